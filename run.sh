@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Set up the project's virtual environment (torch 2.13.0 CPU build first) and run a job in it.
-#   ./run.sh demo   synthesize a blurry sequence from the embedded demo scene (no download) and describe it
+#   ./run.sh demo   blurbench slam on the embedded demo scene with blur synthesized on the fly (no download)
 #   ./run.sh test   run the test suite
 #   ./run.sh setup  only create/refresh .venv
 # Environment: VENV (default .venv), PYTHON (default python3), PYTEST_ARGS (extra pytest arguments).
@@ -25,8 +25,7 @@ case "${1:-}" in
   demo)
     setup
     shift
-    "$VENV/bin/blurbench" synthesize --seq demo --num-frames 30 --subframes 9 --exposure 0.8 \
-      --out out/demo-blurry --resume "$@"
+    "$VENV/bin/blurbench" slam --seq demo --out out/slam-demo --resume "$@"
     ;;
   test)
     setup

@@ -70,6 +70,8 @@ def _add_dataclass_options(p: argparse.ArgumentParser, cls: type, group_title: s
     g = p.add_argument_group(group_title)
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(hints[f.name]):
+            continue  # nested sections are set with --set section.option=value or a config file
         flag = "--" + f.name.replace("_", "-")
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
         shown = ",".join(default) if isinstance(default, tuple) else default
@@ -104,6 +106,26 @@ def cmd_synthesize(args: argparse.Namespace) -> int:
     res = synthesize(seq, cfg, out, resume=args.resume, progress=not args.quiet)
     print(res.summary())
     return 0
+
+
+def cmd_slam(args: argparse.Namespace) -> int:
+    from .slam import DemoInput, SlamConfig, open_slam_input, run_slam
+
+    cfg = _build(SlamConfig, args)
+    opts: dict[str, Any] = {}
+    if args.max_diff is not None:
+        opts["max_diff_s"] = args.max_diff
+    if args.fmt:
+        opts["fmt"] = args.fmt
+    name = str(args.seq)
+    out = Path(args.out) if args.out else Path("out") / f"slam-{Path(name).name.replace(':', '_')}"
+    demo = DemoInput(frames=args.demo_frames, blur=args.demo_blur, seed=cfg.seed)
+    seq = open_slam_input(name, out, cfg.width, cfg.height, demo, data_root=args.data_root,
+                          progress=not args.quiet, **opts)
+    log.info("SLAM on %s (%d frames, %s) -> %s", seq.name, len(seq), seq.format, out)
+    res = run_slam(seq, cfg, out, resume=args.resume, progress=not args.quiet)
+    print(res.summary())
+    return 130 if res.interrupted else 0
 
 
 def cmd_datasets_list(args: argparse.Namespace) -> int:
@@ -319,6 +341,15 @@ def cmd_bench_raster(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_slam(args: argparse.Namespace) -> int:
+    from .slam.bench import bench_slam
+
+    rows = bench_slam(shared_data=args.shared_data, demo_frames=args.demo_frames, kitchen_frames=args.kitchen_frames,
+                      work=args.work, quick=args.quick, threads=args.threads)
+    print(json.dumps({"bench": "slam", "rows": rows}, indent=2))
+    return 0
+
+
 def cmd_bench_metrics(args: argparse.Namespace) -> int:
     from .bench import bench_metrics
 
@@ -468,6 +499,39 @@ def build_parser() -> argparse.ArgumentParser:
     rk.add_argument("--no-cache", action="store_true", help="do not use the score cache")
     rk.set_defaults(func=cmd_rank_metrics)
 
+    sl = sub.add_parser("slam", help="blur-aware RGB-D SLAM with a 3D Gaussian map (tracking, routing, mapping, "
+                                     "loops) and its evaluation",
+                        description="Route every frame (sharp / deblurred / failed) with the blur detector, track "
+                                    "sharp and deblurred frames with dense RGB-D odometry, extrapolate failed ones, map "
+                                    "keyframes into 3D Gaussians, close loops with a pose graph, and write "
+                                    "trajectory.txt, keyframes.txt, map.ply, renders/, frames.csv, runtime.json, "
+                                    "config.yaml and (with ground truth) metrics.json. Default input: the embedded "
+                                    "demo scene with blur synthesized on the fly.")
+    _add_common(sl)
+    sl.add_argument("--seq", "--input", dest="seq", default="demo", metavar="NAME|PATH",
+                    help="sequence name (demo, fr3_office, ...; see `blurbench datasets list`) or a folder in any "
+                         "supported layout (default: demo)")
+    sl.add_argument("--format", dest="fmt", default=None, metavar="FMT", help="force a reader (see synthesize --help)")
+    sl.add_argument("--data-root", default=None, metavar="DIR",
+                    help="where named sequences live (default: $BLURBENCH_DATA, else ~/.cache/blurbench)")
+    sl.add_argument("--max-diff", type=float, default=None, metavar="S",
+                    help="TUM: maximum colour/depth timestamp difference for association, seconds (default: 0.02)")
+    sl.add_argument("--demo-frames", type=int, default=90, metavar="N", help="demo: frames along the fr1_desk path "
+                                                                             "(30 Hz; default: 90)")
+    sl.add_argument("--demo-blur", default="mixed", choices=("mixed", "motion", "none"),
+                    help="demo: blur synthesized on the fly: mixed (random exposure per frame), motion (full-interval "
+                         "exposure) or none (default: mixed)")
+    sl.add_argument("--out", default=None, metavar="DIR", help="output folder (default: out/slam-<seq>)")
+    sl.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out (same options)")
+    sl.add_argument("--config", default=None, metavar="FILE", help="YAML or TOML file of options; nested sections "
+                                                                    "tracking:, mapping:, growth:")
+    sl.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override any option, nested ones too (e.g. --set mapping.iterations=60); repeatable")
+    from .slam.config import SlamConfig
+
+    _add_dataclass_options(sl, SlamConfig, "SLAM options")
+    sl.set_defaults(func=cmd_slam)
+
     d = sub.add_parser("datasets", help="list, inspect, download and verify sequences")
     dsub = d.add_subparsers(dest="datasets_command", metavar="ACTION", required=True)
     dl = dsub.add_parser("list", help="the named sequences and whether they are on disk")
@@ -529,6 +593,18 @@ def build_parser() -> argparse.ArgumentParser:
                     help="skip the mapping-iterations/s measurement (render + 0.8 L1 + 0.2 (1-SSIM) + depth L1 + "
                          "backward + Adam, on the largest size with the second N; default: measured)")
     br.set_defaults(func=cmd_bench_raster)
+    bsl = bsub.add_parser("slam", help="SLAM targets side by side: demo with mixed blur (ours, fixed vs relative "
+                                       "threshold, --blur-handling off/all, OpenCV odometry) and 7-Scenes redkitchen "
+                                       "(ours vs OpenCV); ATE, PSNR, frames/s, peak memory (JSON rows)")
+    bsl.add_argument("--shared-data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
+                     metavar="DIR", help="folder holding 7scenes_redkitchen/ (default: ../shared/data beside the "
+                                         "checkout; skipped when absent)")
+    bsl.add_argument("--demo-frames", type=int, default=90, help="demo frames (default: 90)")
+    bsl.add_argument("--kitchen-frames", type=int, default=500, help="redkitchen frames (default: 500)")
+    bsl.add_argument("--work", default=None, metavar="DIR", help="where the runs write (default: a temporary folder)")
+    bsl.add_argument("--threads", type=int, default=None, help="torch threads per run (default: torch's default)")
+    bsl.add_argument("--quick", action="store_true", help="30 frames each: a smoke run, not the targets")
+    bsl.set_defaults(func=cmd_bench_slam)
     bm = bsub.add_parser("metrics", help="time per metric and for the whole offline panel on a 640x480 photograph, "
                                          "beside the reference implementations")
     bm.add_argument("--repeats", type=int, default=3, help="timed runs per metric; the best is reported (default: 3)")

@@ -19,8 +19,12 @@ from __future__ import annotations
 
 import functools
 import warnings
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import torch
 
 
 @functools.cache
@@ -102,3 +106,22 @@ def srgb_encode_reference(x: np.ndarray) -> np.ndarray:
     """IEC 61966-2-1 encoding written out: ``12.92 x`` below 0.0031308, else ``1.055 x^(1/2.4) − 0.055``."""
     x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
+
+
+def srgb_to_linear_torch(v: torch.Tensor) -> torch.Tensor:
+    """Differentiable sRGB decoding (IEC 61966-2-1) of a tensor in [0, 1], any device and float dtype; values
+    outside [0, 1] follow the same formula mirrored through 0 (keeps gradients finite)."""
+    import torch
+
+    a = v.abs()
+    lin = torch.where(a <= 0.04045, a / 12.92, ((a.clamp_min(0.04045) + 0.055) / 1.055) ** 2.4)
+    return torch.sign(v) * lin
+
+
+def linear_to_srgb_torch(x: torch.Tensor) -> torch.Tensor:
+    """Differentiable sRGB encoding (inverse of :func:`srgb_to_linear_torch`), any device and float dtype."""
+    import torch
+
+    a = x.abs()
+    enc = torch.where(a <= 0.0031308, 12.92 * a, 1.055 * a.clamp_min(0.0031308) ** (1 / 2.4) - 0.055)
+    return torch.sign(x) * enc

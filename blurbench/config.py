@@ -90,14 +90,33 @@ def build_config(cls: type[C], *layers: dict[str, Any] | None) -> C:
 
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
+    nested = {n for n in names if dataclasses.is_dataclass(hints[n])}
     values: dict[str, Any] = {}
+    sub_layers: dict[str, list[dict[str, Any]]] = {n: [] for n in nested}
     for layer in layers:
         for k, v in (layer or {}).items():
             key = k.replace("-", "_")
+            head, _, rest = key.partition(".")
+            if head in nested:  # a nested section: ``section: {...}`` or ``section.option: value``
+                if rest:
+                    sub_layers[head].append({rest: v})
+                elif isinstance(v, dict):
+                    sub_layers[head].append(v)
+                elif dataclasses.is_dataclass(v):
+                    sub_layers[head].append(dataclasses.asdict(v))
+                else:
+                    raise ConfigError(f"{head}: expected a mapping of {hints[head].__name__} options, got {v!r}")
+                continue
             if key not in names:
-                close = difflib.get_close_matches(key, names, n=1)
+                close = difflib.get_close_matches(key, names | {f"{n}.*" for n in nested}, n=1)
                 raise ConfigError(f"unknown option {k!r}" + (f"; did you mean {close[0]!r}?" if close else ""))
             values[key] = _coerce(v, hints[key], key)
+    for n in nested:
+        if sub_layers[n]:
+            try:
+                values[n] = build_config(hints[n], *sub_layers[n])
+            except ConfigError as e:
+                raise ConfigError(f"{n}.{e}") from None
     try:
         return cls(**values)
     except (TypeError, ValueError) as e:
@@ -116,8 +135,13 @@ def parse_set_pairs(pairs: list[str] | None) -> dict[str, Any]:
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:
-    d = dataclasses.asdict(cfg)
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+    """Plain dict of a (possibly nested) config dataclass; tuples become lists (YAML-friendly)."""
+    def plain(v):
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return list(v) if isinstance(v, tuple) else v
+
+    return plain(dataclasses.asdict(cfg))
 
 
 def write_config(path: str | Path, cfg: Any, extra: dict[str, Any] | None = None) -> None:

@@ -25,3 +25,9 @@ jobs:
   - {name: study/demo-gopro-10-metrics, kind: rank,
      pairs: ["{work}/synth/demo-pairs-no-deblur-data", "{shared}/gopro_pairs"],
      metrics: [s3, jnb, mlv, cpbd, blur_effect, lapv, teng, brisque, niqe, piqe]}
+  # blurbench slam itself: the demo with mixed blur synthesized on the fly, and real 7-Scenes frames (ATE,
+  # keyframe renders against the sharp ground truth where it exists)
+  - {name: slam/demo-mixed-24, kind: slam, seq: demo, demo: {frames: 24, blur: mixed}, width: 160, height: 120,
+     threads: 2}
+  - {name: slam/7scenes-redkitchen-60, kind: slam, seq: "{shared}/7scenes_redkitchen", max_frames: 60, width: 160,
+     height: 120, threads: 2}

@@ -194,10 +194,53 @@ def _ssim_chw(x: torch.Tensor, y: torch.Tensor, data_range: float) -> torch.Tens
 
 def ssim_torch(pred: torch.Tensor, gt: torch.Tensor, data_range: float = 1.0) -> torch.Tensor:
     """Differentiable mean SSIM of ``[H, W, C]`` tensors (same definition as :func:`ssim`, border included in the
-    mean — the usual choice for a training loss); any device and float dtype. Returns a 0-d tensor."""
-    x = pred.permute(2, 0, 1).unsqueeze(1)
-    y = gt.to(pred.dtype).permute(2, 0, 1).unsqueeze(1)
-    return _ssim_chw(x, y, data_range).mean()
+    mean — the usual choice for a training loss); any device and float dtype. Returns a 0-d tensor.
+
+    Fast form for mapping losses: the separable Gaussian filter with its symmetric-reflection border is one
+    banded ``[H, H]`` and one ``[W, W]`` matrix (:func:`_blur_matrix`), so the five local moments are two
+    batched matrix products (and so is their backward), far quicker on CPU than 1-channel convolutions and
+    their backward. It is the same linear map as :func:`_gaussian_blur` (only the summation order differs).
+    """
+    x = pred.permute(2, 0, 1)  # [C, H, W]
+    y = gt.to(pred.dtype).permute(2, 0, 1)
+    c, h, w = x.shape
+    if h + w > _SSIM_MATRIX_MAX:  # the dense band matrices cost O(H W (H + W)): large images use the convolutions
+        return _ssim_chw(x.unsqueeze(1), y.unsqueeze(1), data_range).mean()
+    Bh = _blur_matrix(h, x.dtype, x.device)
+    Bw = _blur_matrix(w, x.dtype, x.device)
+    if y.requires_grad:
+        ux, uy, uxx, uyy, uxy = (Bh @ torch.cat([x, y, x * x, y * y, x * y]) @ Bw.T).split(c)
+    else:  # the target's moments need no backward: only the three images that depend on pred are in the graph
+        ux, uxx, uxy = (Bh @ torch.cat([x, x * x, x * y]) @ Bw.T).split(c)
+        with torch.no_grad():
+            uy, uyy = (Bh @ torch.cat([y, y * y]) @ Bw.T).split(c)
+    vx = uxx - ux * ux  # population (weighted) variances / covariance
+    vy = uyy - uy * uy
+    vxy = uxy - ux * uy
+    c1 = (SSIM_K1 * data_range) ** 2
+    c2 = (SSIM_K2 * data_range) ** 2
+    return (((2 * ux * uy + c1) * (2 * vxy + c2)) / ((ux * ux + uy * uy + c1) * (vx + vy + c2))).mean()
+
+
+_SSIM_MATRIX_MAX = 2400
+"""``ssim_torch`` uses the matrix form while ``H + W`` is at most this (1280x960 and below). Measured at
+320x240 only (about 15x faster than the convolutions there, forward + backward); the bound keeps the dense
+products' O(H W (H + W)) cost away from large images, where it has not been measured."""
+
+
+@functools.lru_cache(maxsize=32)
+def _blur_matrix(n: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``[n, n]`` matrix ``B`` with ``B @ v`` = the SSIM Gaussian filter (σ = 1.5, 11 taps) of a length-``n``
+    signal with half-sample symmetric reflection at both ends (:func:`_symmetric_index`): row ``i`` holds the
+    taps at the reflected indices of ``i-5 .. i+5`` (taps landing on the same index are summed)."""
+    taps = _gaussian_taps(SSIM_SIGMA, SSIM_TRUNCATE, torch.float64, torch.device("cpu"))
+    r = (taps.numel() - 1) // 2
+    src = _symmetric_index(n, r, torch.device("cpu"))  # [n + 2r]
+    rows = torch.arange(n)[:, None].expand(n, 2 * r + 1)
+    cols = src[torch.arange(n)[:, None] + torch.arange(2 * r + 1)[None, :]]
+    B = torch.zeros(n, n, dtype=torch.float64).index_put_((rows.reshape(-1), cols.reshape(-1)),
+                                                          taps.repeat(n), accumulate=True)
+    return B.to(dtype=dtype, device=device)
 
 
 def ssim_map(pred: Any, gt: Any, data_range: float = 1.0, *, device: str | torch.device | None = None,

@@ -234,7 +234,8 @@ def run_suite(suite_path: str | Path, work_dir: str | Path, shared_data: str | P
               progress: bool = True) -> list[str]:
     """Run the jobs of a suite file into ``work_dir``; returns the result folders written.
 
-    Job kinds: ``eval`` (``est``, ``gt`` and any EvalConfig option, or ``renders``/``gt_images``),
+    Job kinds: ``eval`` (``est``, ``gt`` and any EvalConfig option, or ``renders``/``gt_images``), ``slam``
+    (``seq``, optional ``demo: {frames, blur, ...}`` and any SlamConfig option; its ``metrics.json`` is the result),
     ``synthesize`` (``seq`` + SynthConfig options, then the blurry frames are scored against the sharp ground
     truth: the "no deblurring" floor) and ``rank`` (``pairs``: pair datasets, ``metrics``: names; the detector
     study, written as ``ranking.csv`` and friends). Paths may use ``{shared}`` for the shared data folder and ``{work}``;
@@ -286,7 +287,15 @@ def run_suite(suite_path: str | Path, work_dir: str | Path, shared_data: str | P
             pairs = [p for src in job.pop("pairs") for p in load_pairs(sub(src))]
             rank_metrics(pairs, out, metrics=job.pop("metrics", None), n_boot=int(job.pop("bootstrap", 200)),
                          cache=None, progress=progress)
+        elif kind == "slam":
+            from ..slam import DemoInput, SlamConfig, open_slam_input, run_slam
+
+            demo = DemoInput(**(job.pop("demo", None) or {}))
+            spec_seq = job.pop("seq")
+            cfg = build_config(SlamConfig, job)
+            seq = open_slam_input(spec_seq, out, cfg.width, cfg.height, demo, progress=progress)
+            run_slam(seq, cfg, out, progress=progress)
         else:
-            raise ConfigError(f"{suite_path}: job {name}: unknown kind {kind!r} (eval, synthesize or rank)")
+            raise ConfigError(f"{suite_path}: job {name}: unknown kind {kind!r} (eval, synthesize, rank or slam)")
         done.append(str(out))
     return done

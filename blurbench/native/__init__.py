@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
 import logging
 import os
 import shutil
@@ -21,7 +22,7 @@ log = logging.getLogger(__name__)
 SOURCES = ("splat.cpp",)
 KERNEL_VERSION = 2  # bump when a kernel's signature changes
 RASTER_SOURCES = ("raster.cpp",)
-RASTER_KERNEL_VERSION = 1  # bump when raster.cpp's signature changes
+RASTER_KERNEL_VERSION = 2  # bump when raster.cpp's signature changes
 RASTER_CFLAGS = ("-O3", "-fopenmp", "-ffp-contract=off")  # no FMA contraction: the same rounding as torch
 
 
@@ -36,8 +37,20 @@ def _name() -> str:
     return f"blurbench_native_v{KERNEL_VERSION}_torch{_torch_tag()}"
 
 
+def source_digest(sources: tuple[str, ...], cflags: tuple[str, ...] = ()) -> str:
+    """First 12 hex digits of the SHA-256 of the sources' bytes and the flags: part of the extension's name
+    and build folder, so an edited source (or other flags) never loads a stale cached build."""
+    h = hashlib.sha256()
+    here = Path(__file__).parent
+    for s in sources:
+        h.update(s.encode() + b"\0" + (here / s).read_bytes() + b"\0")
+    h.update(" ".join(cflags).encode())
+    return h.hexdigest()[:12]
+
+
 def _raster_name() -> str:
-    return f"blurbench_raster_v{RASTER_KERNEL_VERSION}_torch{_torch_tag()}"
+    return (f"blurbench_raster_v{RASTER_KERNEL_VERSION}_{source_digest(RASTER_SOURCES, RASTER_CFLAGS)}"
+            f"_torch{_torch_tag()}")
 
 
 def build_dir() -> Path:
@@ -77,10 +90,12 @@ def load() -> Any | None:
 
 @functools.cache
 def load_raster() -> Any | None:
-    """The compiled Gaussian rasteriser kernel (``raster.cpp``, its own extension and build folder), or None
-    when it cannot be had (a warning says why, once; ``BLURBENCH_NATIVE=0`` disables it too)."""
-    return _build(_raster_name(), RASTER_SOURCES, build_dir() / "raster", "native raster kernel",
-                  RASTER_CFLAGS)
+    """The compiled Gaussian rasteriser kernel (``raster.cpp``: projection and compositing, forward and
+    backward), or None when it cannot be had (a warning says why, once; ``BLURBENCH_NATIVE=0`` disables it
+    too). Its name and build folder carry a digest of the source and flags (:func:`source_digest`), so a
+    changed ``raster.cpp`` is always rebuilt rather than a stale cached module loaded."""
+    name = _raster_name()
+    return _build(name, RASTER_SOURCES, build_dir() / "raster" / name, "native raster kernel", RASTER_CFLAGS)
 
 
 @contextlib.contextmanager

@@ -34,11 +34,26 @@ def bench_scene(n: int, width: int, height: int, seed: int = 0):
     return (means, quats, ls, op, col), torch.eye(4), K
 
 
-def _time_config(backend: str, width: int, height: int, n: int, repeats: int) -> dict[str, Any]:
+def _backend_fn(backend: str):
+    """The render function for a back-end name; ``"native:torch"`` is the native back-end with the older
+    PyTorch per-Gaussian stage (``rasterize_native(..., projection="torch")``), for comparison."""
+    import functools
+
     from .dispatch import BACKENDS, capabilities
 
     capabilities()  # registers "native" when it builds
-    fn = BACKENDS[backend]
+    if backend == "native:torch":
+        from .native import rasterize_native
+
+        return functools.partial(rasterize_native, projection="torch")
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown or unavailable back-end {backend!r}; available: "
+                         f"{', '.join(sorted(BACKENDS) + ['native:torch'])}")
+    return BACKENDS[backend]
+
+
+def _time_config(backend: str, width: int, height: int, n: int, repeats: int) -> dict[str, Any]:
+    fn = _backend_fn(backend)
     params, T, K = bench_scene(n, width, height)
     leaves = [p.clone().requires_grad_() for p in params]
     pd = torch.zeros(6, requires_grad=True)
@@ -73,7 +88,8 @@ def bench_raster(sizes=((160, 120), (320, 240)), ns=(5000, 20000, 50000), backen
     """Rows ``{backend, width, height, n, fwd_bwd_ms (best of repeats), fwd_bwd_ms_median, repeats, threads,
     peak_rss_mb}`` for every back-end × size × ``n`` (float32, CPU, one camera, with a pose gradient).
 
-    ``backends`` defaults to the available CPU ones (``reference`` and, when it builds, ``native``).
+    ``backends`` defaults to the available CPU ones (``reference`` and, when it builds, ``native``);
+    ``"native:torch"`` times the native back-end with the older PyTorch per-Gaussian stage.
     ``isolate=False`` runs in this process (then ``peak_rss_mb`` is the process's running peak).
     """
     from .dispatch import capabilities
@@ -104,32 +120,49 @@ def bench_raster(sizes=((160, 120), (320, 240)), ns=(5000, 20000, 50000), backen
 def bench_mapping(width: int = 320, height: int = 240, n: int = 20000, iterations: int = 20,
                   backend: str = "auto") -> dict[str, Any]:
     """Mapping iterations per second: render, colour loss 0.8·L1 + 0.2·(1 − SSIM), L1 depth loss, backward,
-    one Adam step over every Gaussian parameter — against a fixed target rendered from a perturbed copy of the
-    scene. Target on the 2-core reference machine: ≥ 15 iterations/s at 320x240 with N = 20k."""
-    from ..evaluation.images import ssim_torch
-    from .dispatch import BACKENDS, capabilities, resolve_backend
+    one Adam step (``fused=True``) over every Gaussian parameter — against a fixed target rendered from a
+    perturbed copy of the scene. Target on the 2-core reference machine: ≥ 15 iterations/s at 320x240 with
+    N = 20k. ``backend``: a name for :func:`~blurbench.raster.rasterize` or ``"native:torch"``.
 
-    capabilities()  # registers "native" when it builds
-    name = resolve_backend(backend, torch.device("cpu"), torch.float32)
-    fn = BACKENDS[name]
+    Besides ``iterations_per_s`` the result holds ``phase_ms``: the median wall time per iteration of each phase
+    (``render`` forward, ``loss`` forward incl. SSIM, ``backward``, ``adam``), measured in the same run.
+    """
+    from ..evaluation.images import ssim_torch
+    from .dispatch import resolve_backend
+
+    name = backend if backend == "native:torch" else resolve_backend(backend, torch.device("cpu"), torch.float32)
+    fn = _backend_fn(name)
     params, T, K = bench_scene(n, width, height)
     with torch.no_grad():
         target_params = [p + 0.01 * torch.randn_like(p) for p in params]
         tgt = fn(*target_params, T, K, width, height)
         tgt_rgb, tgt_depth = tgt.rgb.detach(), tgt.depth.detach()
     leaves = [p.clone().requires_grad_() for p in params]
-    opt = torch.optim.Adam(leaves, lr=1e-3)
+    try:
+        opt = torch.optim.Adam(leaves, lr=1e-3, fused=True)
+    except (RuntimeError, TypeError):  # a torch without the fused CPU Adam
+        opt = torch.optim.Adam(leaves, lr=1e-3)
+    phases: dict[str, list[float]] = {"render": [], "loss": [], "backward": [], "adam": []}
 
     def iteration():
+        t0 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
         out = fn(*leaves, T, K, width, height)
+        t1 = time.perf_counter()
         colour = 0.8 * (out.rgb - tgt_rgb).abs().mean() + 0.2 * (1.0 - ssim_torch(out.rgb, tgt_rgb))
         loss = colour + (out.depth - tgt_depth).abs().mean()
+        t2 = time.perf_counter()
         loss.backward()
+        t3 = time.perf_counter()
         opt.step()
+        t4 = time.perf_counter()
+        for key, dt in zip(phases, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+            phases[key].append(dt * 1e3)
         return float(loss.detach())
 
     first = iteration()  # warm-up
+    for v in phases.values():
+        v.clear()
     t0 = time.perf_counter()
     last = first
     for _ in range(iterations):
@@ -137,4 +170,5 @@ def bench_mapping(width: int = 320, height: int = 240, n: int = 20000, iteration
     dt = time.perf_counter() - t0
     return {"bench": "mapping", "backend": name, "width": width, "height": height, "n": n,
             "iterations": iterations, "iterations_per_s": round(iterations / dt, 2), "loss_first": round(first, 5),
-            "loss_last": round(last, 5), "target_iterations_per_s": 15.0, "threads": torch.get_num_threads()}
+            "loss_last": round(last, 5), "target_iterations_per_s": 15.0, "threads": torch.get_num_threads(),
+            "phase_ms": {k: round(statistics.median(v), 2) for k, v in phases.items()}}

@@ -1,8 +1,9 @@
 """Back-end registry and :func:`rasterize`, the one entry point callers use.
 
-Back-ends: ``"reference"`` (pure PyTorch, always available, the ground truth), ``"native"`` (the C++ pixel
-stage of :mod:`blurbench.raster.native`, CPU float32; registered once ``blurbench.native.load_raster()`` has
-built it; other dtypes/devices given to it are served by the reference) and ``"gsplat"`` (no adapter yet: it can
+Back-ends: ``"reference"`` (pure PyTorch, always available, the ground truth), ``"native"`` (the C++/OpenMP
+projection and compositing of :mod:`blurbench.raster.native`, forward and backward, CPU float32; registered
+once ``blurbench.native.load_raster()`` has built it; other dtypes/devices given to it are served by the
+reference) and ``"gsplat"`` (no adapter yet: it can
 only be reported, never selected). ``backend="auto"`` picks gsplat for CUDA inputs when it is available, the
 native kernel for CPU float32 inputs when it builds, else the reference.
 """
@@ -49,7 +50,7 @@ def _native_status() -> tuple[bool, str]:
     from .native import rasterize_native
 
     BACKENDS["native"] = rasterize_native
-    return True, "native C++ pixel stage (CPU float32; other dtypes/devices use the reference)"
+    return True, "native C++ projection and compositing (CPU float32; other dtypes/devices use the reference)"
 
 
 def capabilities() -> dict[str, tuple[bool, str]]:

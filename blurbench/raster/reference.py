@@ -38,8 +38,11 @@ evaluated there — an exact optimisation: the others would contribute exactly 0
 
 def quat_to_rotmat_wxyz(q: torch.Tensor) -> torch.Tensor:
     """``[..., 4]`` quaternions **(w, x, y, z)** -> ``[..., 3, 3]`` rotation matrices (normalises ``q``)."""
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(q.dtype).tiny ** 0.5)
     w, x, y, z = q.unbind(-1)
+    # |q| written out (not q.norm) so that its float rounding is fixed: the native kernel repeats it exactly
+    # (clamped before the sqrt: a zero quaternion gets a zero gradient rather than sqrt's infinite one)
+    n = (w * w + x * x + y * y + z * z).clamp_min(torch.finfo(q.dtype).tiny).sqrt()
+    w, x, y, z = w / n, x / n, y / n, z / n
     rows = [
         1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
         2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
@@ -77,17 +80,31 @@ def se3_exp_torch(xi: torch.Tensor) -> torch.Tensor:
 
 
 def _project(means, quats, log_scales, R, t, fx, fy, cx, cy):
-    """Camera-space means ``p [N,3]``, pixel means ``uv [N,2]``, 2D covariance entries ``a, b, c [N]``."""
-    p = means @ R.T + t
-    x, y, z = p.unbind(-1)
+    """Camera-space means ``p [N,3]``, pixel means ``uv [N,2]``, 2D covariance entries ``a, b, c [N]``.
+
+    ``Σ' = (J G)(J G)ᵀ + 0.3 I`` with ``G = R R(q) S`` (the Gaussian's axes in the camera frame) and ``J`` the
+    2x3 projection Jacobian at ``p``: the same matrix as ``J W Σ Wᵀ Jᵀ``. Every product and sum is written out
+    elementwise in a fixed order (no matmul, whose blocking and FMA use vary), so the float rounding is defined
+    here and the native kernel (``blurbench/native/raster.cpp``) repeats it bit for bit.
+    """
+    mx, my, mz = means.unbind(-1)
+    x = R[0, 0] * mx + R[0, 1] * my + R[0, 2] * mz + t[0]
+    y = R[1, 0] * mx + R[1, 1] * my + R[1, 2] * mz + t[1]
+    z = R[2, 0] * mx + R[2, 1] * my + R[2, 2] * mz + t[2]
+    p = torch.stack([x, y, z], -1)
     zs = torch.where(z > 0, z, torch.ones_like(z))  # caller culls z <= near; keep the math finite
     uv = torch.stack([fx * x / zs + cx, fy * y / zs + cy], -1)
-    M = quat_to_rotmat_wxyz(quats) * torch.exp(log_scales)[:, None, :]  # R(q) S
-    cov_c = R @ (M @ M.transpose(1, 2)) @ R.T  # W Σ Wᵀ, [N,3,3]
-    o = torch.zeros_like(z)
-    J = torch.stack([fx / zs, o, -fx * x / zs ** 2, o, fy / zs, -fy * y / zs ** 2], -1).reshape(-1, 2, 3)
-    cov2 = J @ cov_c @ J.transpose(1, 2)
-    return p, uv, cov2[:, 0, 0] + DILATION, cov2[:, 0, 1], cov2[:, 1, 1] + DILATION
+    M = quat_to_rotmat_wxyz(quats) * torch.exp(log_scales)[:, None, :]  # R(q) S, [N,3,3]
+    G = R[None, :, 0:1] * M[:, 0:1, :] + R[None, :, 1:2] * M[:, 1:2, :] + R[None, :, 2:3] * M[:, 2:3, :]  # R M
+    zz = zs * zs
+    j00, j02 = fx / zs, -fx * x / zz
+    j11, j12 = fy / zs, -fy * y / zz
+    T0 = j00[:, None] * G[:, 0] + j02[:, None] * G[:, 2]  # rows of J G, [N,3]
+    T1 = j11[:, None] * G[:, 1] + j12[:, None] * G[:, 2]
+    a = T0[:, 0] * T0[:, 0] + T0[:, 1] * T0[:, 1] + T0[:, 2] * T0[:, 2] + DILATION
+    b = T0[:, 0] * T1[:, 0] + T0[:, 1] * T1[:, 1] + T0[:, 2] * T1[:, 2]
+    c = T1[:, 0] * T1[:, 0] + T1[:, 1] * T1[:, 1] + T1[:, 2] * T1[:, 2] + DILATION
+    return p, uv, a, b, c
 
 
 def _composite(pix, uv, conic, opac, col, z):
@@ -275,13 +292,13 @@ def rasterize_reference(means, quats, log_scales, opacity_logits, colors, T_cw, 
     return stack_outputs([_render_one(preps[k], means2d[k], colors, **kw) for k in range(len(preps))], means2d)
 
 
-def prepare_cameras(means, quats, log_scales, opacity_logits, colors, T_cw, K, width, height, near, far,
-                    background, pose_delta):
-    """Input checks and conversion, and the per-Gaussian stage for every camera (shared by the back-ends).
+def convert_inputs(means, quats, log_scales, opacity_logits, colors, T_cw, K, width, height, background,
+                   pose_delta) -> dict:
+    """Input checks and conversion to ``means``' dtype and device (shared by the back-ends).
 
-    Returns ``(preps, means2d, single, kw)``: one :func:`_prepare` dict per camera, the (stacked for batches)
-    ``means2d`` whose gradient is retained, whether the call was for one camera, and ``kw`` = width, height,
-    background and the converted ``colors``.
+    Returns a dict: ``quats``, ``log_scales``, ``opacity_logits``, ``colors`` (converted), ``T_cw [C,4,4]``,
+    ``Ks [C,3,3]``, ``pose_delta [C,6]`` or None, ``single`` (one camera was given: outputs lose the leading
+    ``C``), ``width``, ``height`` (ints) and ``background [3]``. Raises ``ValueError`` on a shape mismatch.
     """
     dt, dev = means.dtype, means.device
 
@@ -293,13 +310,11 @@ def prepare_cameras(means, quats, log_scales, opacity_logits, colors, T_cw, K, w
     pose_delta = None if pose_delta is None else conv(pose_delta)
     quats, log_scales, opacity_logits, colors = conv(quats), conv(log_scales), conv(opacity_logits), conv(colors)
     N = means.shape[0]
-    if (means.shape != (N, 3) or quats.shape != (N, 4) or log_scales.shape != (N, 3)
+    if (means.ndim != 2 or means.shape != (N, 3) or quats.shape != (N, 4) or log_scales.shape != (N, 3)
             or opacity_logits.shape != (N,) or colors.shape != (N, 3)):
         raise ValueError(f"expected means [N,3], quats [N,4], log_scales [N,3], opacity_logits [N], colors [N,3]; "
                          f"got {tuple(means.shape)}, {tuple(quats.shape)}, {tuple(log_scales.shape)}, "
                          f"{tuple(opacity_logits.shape)}, {tuple(colors.shape)}")
-    width, height = int(width), int(height)
-    kw = dict(width=width, height=height, background=background, colors=colors)
     if T_cw.shape == (4, 4):
         if K.shape != (3, 3) or (pose_delta is not None and pose_delta.shape != (6,)):
             raise ValueError("one camera: K must be [3,3] and pose_delta [6]")
@@ -314,11 +329,30 @@ def prepare_cameras(means, quats, log_scales, opacity_logits, colors, T_cw, K, w
     Ks = K.expand(C, 3, 3) if K.shape == (3, 3) else K
     if Ks.shape != (C, 3, 3) or (pose_delta is not None and pose_delta.shape != (C, 6)):
         raise ValueError(f"{C} cameras: K must be [3,3] or [{C},3,3] and pose_delta [{C},6]")
-    preps = [_prepare(means, quats, log_scales, opacity_logits, T_cw[k], Ks[k], width, height, float(near),
-                      float(far), None if pose_delta is None else pose_delta[k]) for k in range(C)]
+    return dict(quats=quats, log_scales=log_scales, opacity_logits=opacity_logits, colors=colors, T_cw=T_cw,
+                Ks=Ks, pose_delta=pose_delta, single=single, width=int(width), height=int(height),
+                background=background)
+
+
+def prepare_cameras(means, quats, log_scales, opacity_logits, colors, T_cw, K, width, height, near, far,
+                    background, pose_delta):
+    """Input checks and conversion, and the per-Gaussian stage for every camera (shared by the back-ends).
+
+    Returns ``(preps, means2d, single, kw)``: one :func:`_prepare` dict per camera, the (stacked for batches)
+    ``means2d`` whose gradient is retained, whether the call was for one camera, and ``kw`` = width, height,
+    background and the converted ``colors``.
+    """
+    c = convert_inputs(means, quats, log_scales, opacity_logits, colors, T_cw, K, width, height, background,
+                       pose_delta)
+    pd = c["pose_delta"]
+    preps = [_prepare(means, c["quats"], c["log_scales"], c["opacity_logits"], c["T_cw"][k], c["Ks"][k],
+                      c["width"], c["height"], float(near), float(far), None if pd is None else pd[k])
+             for k in range(c["T_cw"].shape[0])]
+    single = c["single"]
     means2d = preps[0]["means2d"] if single else torch.stack([q["means2d"] for q in preps])
     if means2d.requires_grad:
         means2d.retain_grad()  # the image is computed from this very tensor: .grad is dL/d(means2d)
+    kw = dict(width=c["width"], height=c["height"], background=c["background"], colors=c["colors"])
     return preps, means2d, single, kw
 
 

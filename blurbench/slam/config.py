@@ -1,0 +1,93 @@
+"""``SlamConfig``: every option of ``blurbench slam`` (units and defaults in the help texts).
+
+Top-level fields become CLI options (``--width``, ``--blur-handling``, ...); the nested sections ``tracking``,
+``mapping``, ``growth`` and ``loop`` are set with ``--set tracking.levels=4`` or a ``--config`` file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from .gaussians import GrowthConfig
+from .loop import LoopConfig
+from .mapping import MappingConfig
+from .tracking import TrackingConfig
+
+BLUR_HANDLING = ("detector", "off", "all")
+
+
+def _f(default, help_text: str):
+    return field(default=default, metadata={"help": help_text})
+
+
+@dataclass
+class SlamConfig:
+    """Options of ``blurbench slam``."""
+
+    width: int = _f(320, "processing width in pixels (frames and intrinsics are resized to it)")
+    height: int = _f(240, "processing height in pixels")
+    start: int = _f(0, "first frame of the sequence to use")
+    max_frames: int | None = _f(None, "at most this many frames (unset: all)")
+    stride: int = _f(1, "use every stride-th frame")
+    device: str = _f("cpu", "torch device (cpu, cuda, cuda:0, ...)")
+    threads: int | None = _f(None, "torch CPU threads (unset: torch's default)")
+    seed: int = _f(0, "random seed (mapping frame sampling, densification)")
+    blur_handling: str = _f("detector", "detector: route frames by the blur detector (sharp / deblurred / failed); "
+                                        "off: every frame is sharp (ablation); all: every frame is treated as "
+                                        "blurry, deblurred and mapped with its blur model (ablation, like peers that "
+                                        "assume all frames are blurry)")
+    detector: str | None = _f(None, "detector.json from `blurbench rank-metrics` (unset: the committed "
+                                    "reports/study/detector.json)")
+    threshold: str = _f("relative", "blur threshold policy: relative (blurry below threshold_ratio x the 90th "
+                                    "percentile of the recent frames' sharpness; default, because a threshold "
+                                    "calibrated on other images misfires on a new scene: see `blurbench bench slam`) "
+                                    "or fixed (the detector's calibrated threshold, as in the paper)")
+    threshold_ratio: float = _f(0.8, "threshold=relative: blurry when sharpness < ratio x the running statistic")
+    threshold_window: int = _f(30, "threshold=relative: frames in the running statistic")
+    deblurrer: str = _f("richardson_lucy", "deblurrer for blurry frames: richardson_lucy (RL-TV with the per-pixel "
+                                           "motion kernel from the tracker's velocity and depth), wiener, onnx, none")
+    deblur_model: str | None = _f(None, "deblurrer=onnx: path of the ONNX network")
+    deblur_iterations: int = _f(20, "richardson_lucy: iterations")
+    exposure_fraction: float | None = _f(None, "exposure as a fraction of the frame interval for blur kernels and "
+                                               "virtual sub-frames (unset: 0.5)")
+    deblurred_target: str = _f("deblurred", "what deblurred keyframes are mapped against: deblurred (the deblurred "
+                                            "image, sharp render; the paper's routing) or blur_model (the "
+                                            "observation, through n_sub virtual sub-frames along the exposure)")
+    n_sub: int = _f(3, "virtual sub-frames rendered per modelled-blur frame (paper: 3; authors: 5 TUM, 7 Replica)")
+    refine_with_map: bool = _f(True, "refine every tracked pose against a render of the map (frame-to-model)")
+    keyframe_translation_m: float = _f(0.06, "new keyframe after this much translation from the last one (m)")
+    keyframe_rotation_deg: float = _f(6.0, "... or this much rotation (degrees)")
+    keyframe_overlap: float = _f(0.7, "... or when less than this fraction of the frame's valid pixels re-project "
+                                      "into the last keyframe")
+    keyframe_max_gap: int = _f(20, "... or after this many frames")
+    keyframe_patience: int = _f(6, "a due keyframe waits up to this many frames for a frame the detector calls "
+                                   "sharp (detector mode only; 0: never wait)")
+    keyframe_min_overlap: float = _f(0.5, "... but not once the overlap with the last keyframe drops below this")
+    global_every: int = _f(20, "global adjustment (pose graph + map over all keyframes) every this many keyframes "
+                               "(0: only at loops and the end)")
+    global_iterations: int = _f(60, "mapping iterations of each global adjustment")
+    final_iterations: int = _f(200, "final refinement pass: mapping iterations over all keyframes")
+    loop_closure: bool = _f(True, "detect and close loops (descriptor + geometric verification + pose graph)")
+    depth_prior: str | None = _f(None, "ONNX monocular depth network for sequences without depth (metric depth, "
+                                       "metres; see blurbench.slam.depth_prior)")
+    checkpoint_every: int = _f(10, "write a checkpoint every this many keyframes (--resume continues from it)")
+    write_renders: bool = _f(True, "write keyframe renders (renders/) and evaluate them against the sharp ground "
+                                   "truth when it exists")
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    growth: GrowthConfig = field(default_factory=GrowthConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+
+    def __post_init__(self):
+        from ..errors import ConfigError
+
+        if self.blur_handling not in BLUR_HANDLING:
+            raise ConfigError(f"blur_handling must be one of {', '.join(BLUR_HANDLING)}, got {self.blur_handling!r}")
+        if self.width < 32 or self.height < 24:
+            raise ConfigError(f"processing size {self.width}x{self.height} is too small (at least 32x24)")
+        if self.deblurred_target not in ("deblurred", "blur_model"):
+            raise ConfigError(f"deblurred_target must be deblurred or blur_model, got {self.deblurred_target!r}")
+        if self.stride < 1:
+            raise ConfigError("stride must be >= 1")
+        if self.exposure_fraction is not None and not 0 <= self.exposure_fraction <= 1:
+            raise ConfigError("exposure_fraction must be in [0, 1]")

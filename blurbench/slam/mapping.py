@@ -1,0 +1,312 @@
+"""Mapping: optimise the Gaussian map (and optionally keyframe poses) over a sliding window of keyframes.
+
+Per iteration one keyframe of the window is rendered (the newest one every other iteration, else a random one —
+the newest keyframe needs the most work, the others keep what is already there) and the loss is
+
+    w_class · ( λ_rgb · ((1 − 0.2)·L1 + 0.2·(1 − SSIM)) + λ_depth · L1_depth ) + λ_scale · scale regulariser
+
+(BRIEF §4): ``w_class`` is ``w_sharp`` > ``w_deblur`` = ``w_fail`` by the frame's class; the colour terms compare
+the exposure-adjusted render ``exp(a) ⊙ I + b`` (``a, b [3]`` learned per keyframe) with the keyframe's target
+(the observation; for deblurred frames the deblurred image); the depth term is on pixels with valid observed depth;
+the scale regulariser penalises elongated Gaussians: ``mean(max(0, s_max/s_min − r_max))``.
+
+**Frame models.** How the map predicts a keyframe's image is the frame's :class:`FrameModel`: a sharp frame is one
+render (:class:`SharpFrameModel`); a frame whose blur is modelled (failed frames, BRIEF §3 / Algorithm 1) is the
+linear-light average of ``N_sub`` virtual sub-frames rendered along the exposure from its start to its end pose
+(:class:`SubframeModel`, ``u = linspace(0, 1, N)``, SLERP + lerp). A learned per-pixel blur model (the Blur Proposal
+Network) plugs in as another :class:`FrameModel` without touching the mapper.
+
+Densification follows 3D Gaussian Splatting: screen-space positional gradients are accumulated per Gaussian;
+those above a threshold are cloned when small and split in two when large; transparent and huge Gaussians are
+pruned. New keyframes seed Gaussians where the map is empty or behind the observation
+(:meth:`~blurbench.slam.gaussians.GaussianMap.seed_mask`).
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from ..color import srgb_to_linear_torch, linear_to_srgb_torch
+from ..evaluation.images import ssim_torch
+from ..geometry import interpolate_pose, invert_T
+from ..raster import rasterize
+from ..raster.reference import se3_exp_torch
+from .gaussians import GaussianMap
+
+
+@dataclass
+class MappingConfig:
+    """Optimisation settings (learning rates are Adam step sizes in the parameter's units)."""
+
+    iterations: int = 40
+    """Iterations per new keyframe."""
+    window: int = 10
+    """Keyframes in the sliding window (the newest ones)."""
+    lambda_rgb: float = 0.8
+    lambda_depth: float = 0.2
+    ssim_weight: float = 0.2
+    """Colour loss (1 − ssim_weight)·L1 + ssim_weight·(1 − SSIM)."""
+    lambda_scale: float = 10.0
+    """Weight of the elongation regulariser."""
+    max_anisotropy: float = 10.0
+    """``r_max``: largest axis ratio that costs nothing."""
+    w_sharp: float = 2.0
+    w_deblur: float = 1.0
+    w_fail: float = 0.1
+    lr_means: float = 2e-4
+    lr_quats: float = 1e-3
+    lr_log_scales: float = 5e-3
+    lr_opacity: float = 5e-2
+    lr_colors: float = 5e-3
+    lr_exposure: float = 1e-2
+    lr_pose: float = 5e-4
+    """Keyframe pose refinement (local bundle adjustment through the map): Adam step on the se(3) increment."""
+    optimize_poses: bool = True
+    densify_every: int = 20
+    """Densify/prune every this many iterations (0: never)."""
+    densify_fraction: float = 0.01
+    """At each densification, the Gaussians with the largest mean screen-space positional gradient — this fraction
+    of those seen since the last one — are cloned (small) or split (large). A fraction rather than an absolute
+    gradient threshold, because the gradient's scale depends on the loss normalisation and image size."""
+    split_scale_m: float = 0.02
+    """Gaussians larger than this (m, largest axis) are split, smaller ones cloned."""
+    prune_opacity: float = 0.005
+    prune_scale_m: float = 0.5
+    max_gaussians: int = 200000
+    near: float = 0.05
+    far: float = 20.0
+    seed: int = 0
+
+
+@dataclass
+class Keyframe:
+    """A keyframe as the mapper sees it (mapping resolution ``H x W``)."""
+
+    kf_id: int
+    frame_index: int
+    timestamp_s: float
+    T_wc: np.ndarray
+    """``[4, 4]`` float64 camera-to-world (refined in place by pose optimisation)."""
+    target_rgb: torch.Tensor
+    """``[H, W, 3]`` sRGB in [0, 1]: the observation, or the deblurred image for deblurred frames."""
+    depth_m: torch.Tensor
+    """``[H, W]`` observed depth (m), 0 = invalid."""
+    frame_class: str
+    """``sharp`` | ``deblurred`` | ``failed``."""
+    model: "FrameModel"
+    exposure: torch.Tensor = field(default_factory=lambda: torch.zeros(2, 3))
+    """``[2, 3]``: per-channel ``(a, b)`` of ``exp(a)·I + b``."""
+
+
+class FrameModel(Protocol):
+    """Predicts a keyframe's image and depth from the map."""
+
+    def predict(self, gmap: GaussianMap, kf: Keyframe, K: torch.Tensor, width: int, height: int,
+                pose_delta: torch.Tensor | None, cfg: MappingConfig) -> tuple[torch.Tensor, torch.Tensor,
+                                                                             torch.Tensor]:
+        """``(rgb [H,W,3] sRGB, depth_normalised [H,W] m, alpha [H,W])`` and must keep ``means2d`` reachable
+        through :attr:`last_means2d` for densification."""
+        ...
+
+
+def _render(gmap: GaussianMap, T_wc: np.ndarray, K: torch.Tensor, width: int, height: int,
+            pose_delta: torch.Tensor | None, cfg: MappingConfig):
+    T_cw = torch.as_tensor(invert_T(T_wc), dtype=torch.float32, device=gmap.device)
+    return rasterize(*gmap.render_args(), T_cw, K, width, height, near=cfg.near, far=cfg.far,
+                     pose_delta=pose_delta)
+
+
+class SharpFrameModel:
+    """One render at the keyframe pose."""
+
+    last_means2d: torch.Tensor | None = None
+
+    def predict(self, gmap, kf, K, width, height, pose_delta, cfg):
+        out = _render(gmap, kf.T_wc, K, width, height, pose_delta, cfg)
+        self.last_means2d = out.means2d
+        return out.rgb, out.depth_normalised, out.alpha
+
+
+class SubframeModel:
+    """Virtual sub-frames (BRIEF §4): the average, in linear light, of ``n_sub`` renders at poses interpolated from
+    ``T_wc_start`` to ``T_wc_end`` (the exposure), each given relative to the keyframe pose so that pose refinement
+    of the keyframe moves the whole exposure with it."""
+
+    last_means2d: torch.Tensor | None = None
+
+    def __init__(self, T_mid_start: np.ndarray, T_mid_end: np.ndarray, n_sub: int = 3):
+        self.T_mid_start = np.asarray(T_mid_start, dtype=np.float64)
+        self.T_mid_end = np.asarray(T_mid_end, dtype=np.float64)
+        self.n_sub = max(1, int(n_sub))
+
+    def predict(self, gmap, kf, K, width, height, pose_delta, cfg):
+        rgbs, depths, alphas, m2 = [], [], [], []
+        for u in np.linspace(0.0, 1.0, self.n_sub):
+            T_rel = interpolate_pose(self.T_mid_start, self.T_mid_end, float(u))
+            out = _render(gmap, kf.T_wc @ T_rel, K, width, height, pose_delta, cfg)
+            rgbs.append(srgb_to_linear_torch(out.rgb.clamp(0, 1)))
+            depths.append(out.depth_normalised)
+            alphas.append(out.alpha)
+            m2.append(out.means2d)
+        self.last_means2d = m2[len(m2) // 2]
+        rgb = linear_to_srgb_torch(torch.stack(rgbs).mean(0))
+        return rgb, torch.stack(depths).mean(0), torch.stack(alphas).mean(0)
+
+
+class Mapper:
+    """Optimises a :class:`GaussianMap` over keyframes. Device and dtype follow the map (float32)."""
+
+    def __init__(self, cfg: MappingConfig, K: torch.Tensor, width: int, height: int):
+        self.cfg = cfg
+        self.K = K
+        self.width, self.height = int(width), int(height)
+        self.rng = random.Random(cfg.seed)
+        self.iterations_done = 0
+
+    def class_weight(self, frame_class: str) -> float:
+        c = self.cfg
+        return {"sharp": c.w_sharp, "deblurred": c.w_deblur, "failed": c.w_fail}[frame_class]
+
+    def loss(self, gmap: GaussianMap, kf: Keyframe, pose_delta: torch.Tensor | None):
+        """The per-keyframe loss (module docstring) and the ``means2d`` tensor of the render."""
+        c = self.cfg
+        rgb, depth, _alpha = kf.model.predict(gmap, kf, self.K, self.width, self.height, pose_delta, c)
+        a, b = kf.exposure[0], kf.exposure[1]
+        rgb = torch.exp(a) * rgb + b
+        tgt = kf.target_rgb
+        l1 = (rgb - tgt).abs().mean()
+        colour = (1 - c.ssim_weight) * l1 + c.ssim_weight * (1 - ssim_torch(rgb, tgt))
+        valid = kf.depth_m > 0
+        ldepth = (depth - kf.depth_m).abs()[valid].mean() if bool(valid.any()) else rgb.sum() * 0
+        loss = self.class_weight(kf.frame_class) * (c.lambda_rgb * colour + c.lambda_depth * ldepth)
+        if len(gmap) and c.lambda_scale > 0:
+            s = gmap.log_scales
+            ratio = torch.exp(s.max(-1).values - s.min(-1).values)
+            loss = loss + c.lambda_scale * (ratio - c.max_anisotropy).clamp_min(0).mean()
+        return loss, kf.model.last_means2d, float(l1.detach())
+
+    def optimize(self, gmap: GaussianMap, window: list[Keyframe], iterations: int | None = None,
+                 fixed_kf_ids: set[int] | None = None, optimize_poses: bool | None = None) -> dict:
+        """Run ``iterations`` steps over ``window`` (newest last). Keyframes in ``fixed_kf_ids`` (default: the
+        first keyframe of the whole map, id 0) keep their pose. Returns statistics."""
+        c = self.cfg
+        iterations = c.iterations if iterations is None else int(iterations)
+        if not window or len(gmap) == 0 or iterations <= 0:
+            return {"iterations": 0}
+        opt_poses = c.optimize_poses if optimize_poses is None else optimize_poses
+        fixed = {0} if fixed_kf_ids is None else set(fixed_kf_ids)
+        leaves = {n: t.detach().clone().requires_grad_(True) for n, t in gmap.params().items()}
+        for n, t in leaves.items():
+            setattr(gmap, n, t)
+        deltas = {kf.kf_id: torch.zeros(6, device=gmap.device, requires_grad=True)
+                  for kf in window if opt_poses and kf.kf_id not in fixed}
+        for kf in window:
+            kf.exposure = kf.exposure.detach().to(gmap.device).requires_grad_(True)
+        opt = self._make_optimizer(leaves, window, deltas)
+        grad_acc = torch.zeros(len(gmap), device=gmap.device)
+        grad_cnt = torch.zeros(len(gmap), device=gmap.device)
+        l1s = []
+        for it in range(iterations):
+            kf = window[-1] if (it % 2 == 0 or len(window) == 1) else self.rng.choice(window[:-1])
+            opt.zero_grad(set_to_none=True)
+            loss, m2, l1 = self.loss(gmap, kf, deltas.get(kf.kf_id))
+            loss.backward()
+            opt.step()
+            l1s.append(l1)
+            if m2 is not None and m2.grad is not None:
+                g = m2.grad.detach().norm(dim=-1)
+                grad_acc += g
+                grad_cnt += (g > 0).float()
+            if c.densify_every and (it + 1) % c.densify_every == 0 and it + 1 < iterations:
+                self._fold_poses(window, deltas)
+                self._densify_and_prune(gmap, grad_acc, grad_cnt)
+                leaves = gmap.params()
+                grad_acc = torch.zeros(len(gmap), device=gmap.device)
+                grad_cnt = torch.zeros(len(gmap), device=gmap.device)
+                deltas = {k: torch.zeros(6, device=gmap.device, requires_grad=True) for k in deltas}
+                opt = self._make_optimizer(leaves, window, deltas)
+        self._fold_poses(window, deltas)
+        gmap.set_params({n: t.detach() for n, t in gmap.params().items()})
+        for kf in window:
+            kf.exposure = kf.exposure.detach()
+        removed = gmap.keep_only(gmap.prune_mask(c.prune_opacity, c.prune_scale_m))
+        self.iterations_done += iterations
+        return {"iterations": iterations, "l1_first": l1s[0], "l1_last": l1s[-1], "pruned": removed,
+                "gaussians": len(gmap)}
+
+    def _make_optimizer(self, leaves, window, deltas):
+        c = self.cfg
+        for n in leaves:
+            leaves[n].requires_grad_(True)
+        groups = [{"params": [leaves["means"]], "lr": c.lr_means},
+                  {"params": [leaves["quats"]], "lr": c.lr_quats},
+                  {"params": [leaves["log_scales"]], "lr": c.lr_log_scales},
+                  {"params": [leaves["opacity_logits"]], "lr": c.lr_opacity},
+                  {"params": [leaves["colors"]], "lr": c.lr_colors},
+                  {"params": [kf.exposure for kf in window], "lr": c.lr_exposure}]
+        if deltas:
+            groups.append({"params": list(deltas.values()), "lr": c.lr_pose})
+        return torch.optim.Adam(groups, eps=1e-15)
+
+    @staticmethod
+    def _fold_poses(window, deltas) -> None:
+        """``T_cw' = exp(δ^) T_cw`` for every refined keyframe, i.e. ``T_wc' = T_wc · exp(δ^)⁻¹``."""
+        for kf in window:
+            d = deltas.get(kf.kf_id)
+            if d is None:
+                continue
+            E = se3_exp_torch(d.detach().double().cpu()).numpy()
+            kf.T_wc = kf.T_wc @ invert_T(E)
+            with torch.no_grad():
+                d.zero_()
+
+    @torch.no_grad()
+    def _densify_and_prune(self, gmap: GaussianMap, grad_acc: torch.Tensor, grad_cnt: torch.Tensor) -> None:
+        c = self.cfg
+        mean_grad = grad_acc / grad_cnt.clamp_min(1)
+        seen = grad_cnt > 0
+        hot = torch.zeros_like(seen)
+        if c.densify_fraction > 0 and int(seen.sum()) > 0:
+            cut = torch.quantile(mean_grad[seen].float(), 1.0 - min(1.0, c.densify_fraction))
+            hot = seen & (mean_grad >= cut) & (mean_grad > 0)
+        room = c.max_gaussians - len(gmap)
+        if room <= 0:
+            hot[:] = False
+        elif int(hot.sum()) > room:
+            idx = torch.nonzero(hot).flatten()
+            top = torch.topk(mean_grad[idx], room).indices
+            hot[:] = False
+            hot[idx[top]] = True
+        big = gmap.log_scales.max(-1).values > float(np.log(c.split_scale_m))
+        clone, split = hot & ~big, hot & big
+        p = {n: t.detach().clone() for n, t in gmap.params().items()}
+        new = {n: [p[n]] for n in p}
+        anchors = [gmap.anchor]
+        if bool(clone.any()):
+            for n in p:
+                new[n].append(p[n][clone])
+            anchors.append(gmap.anchor[clone])
+        if bool(split.any()):
+            # two children sampled from the parent Gaussian, each 1/1.6 of its scale (3DGS)
+            from ..raster.reference import quat_to_rotmat_wxyz
+
+            R = quat_to_rotmat_wxyz(p["quats"][split])
+            s = torch.exp(p["log_scales"][split])
+            kids = []
+            for _ in range(2):
+                off = (R @ (torch.randn_like(s) * s)[..., None])[..., 0]
+                kids.append(p["means"][split] + off)
+            p["log_scales"][split] -= float(np.log(1.6))
+            p["means"][split] = kids[0]
+            new["means"].append(kids[1])
+            for n in ("quats", "log_scales", "opacity_logits", "colors"):
+                new[n].append(p[n][split])
+            anchors.append(gmap.anchor[split])
+        gmap.set_params({n: torch.cat(v) for n, v in new.items()})
+        gmap.anchor = torch.cat(anchors)
+        gmap.keep_only(gmap.prune_mask(c.prune_opacity, c.prune_scale_m))

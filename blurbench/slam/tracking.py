@@ -1,0 +1,870 @@
+"""Dense direct RGB-D tracking: photometric + geometric alignment of two frames on SE(3), coarse to fine.
+
+What is estimated
+    ``T_ref_cur`` (4×4, float64): the pose of the current camera in the reference camera, ``p_ref = T_ref_cur
+    p_cur``, so ``T_wc_cur = T_wc_ref @ T_ref_cur``; plus an affine brightness change ``(a, b)``.
+
+Residuals (per selected reference pixel ``u`` with valid depth ``d``; OpenCV camera axes, metres)
+    ``X = d · K_ref⁻¹ [u, 1]`` (reference camera), ``P = T_cur_ref X = (X', Y', Z')`` (current camera),
+    ``u' = π_cur(P) = (fx X'/Z' + cx, fy Y'/Z' + cy)``.
+
+    - photometric: ``r_I = I_cur(u') − (a · I_ref(u) + b)`` (intensity units, see *Intensity*);
+    - geometric (the warped depth against the measured depth, as in DVO-SLAM / Kerl et al. 2013):
+      ``r_D = D_cur(u') − Z'`` (metres). ``I_cur`` and ``D_cur`` are sampled bilinearly; ``r_D`` is used only
+      where all four depth neighbours of ``u'`` are valid and in range (no averaging with 0 = invalid).
+
+Robust weighting and normalisation
+    Each residual type is divided by its robust scale, ``σ = 1.4826 · median |r|`` (MAD about zero, re-estimated
+    at every Gauss–Newton iteration, floored by ``sigma_floor_*``), then weighted by the robust kernel on
+    ``x = r / σ``: Huber ``w = min(1, k / |x|)``, cost ``ρ = x²/2`` (``|x| ≤ k``) or ``k|x| − k²/2``; Student-t
+    (ν degrees of freedom) ``w = (ν + 1) / (ν + x²)``, cost ``ρ = (ν + 1)/2 · log(1 + x²/ν)``. The total cost is
+    ``E = λ_I Σ ρ(r_I / σ_I) + λ_D Σ ρ(r_D / σ_D)`` (``photometric_weight``, ``depth_weight``).
+
+Optimisation
+    Iteratively re-weighted Gauss–Newton with Levenberg–Marquardt damping, ``(H + μ diag H) Δ = −g`` with
+    ``H = Σ λ w JᵀJ``, ``g = Σ λ w Jᵀ r`` over the normalised residuals and the parameters ``(δ, a, b)``,
+    ``δ = (ρ, ω)`` (translation first, as in :func:`blurbench.geometry.se3_exp`). The increment is a **left**
+    increment of ``T_cur_ref``: ``T_cur_ref ← exp(δ) T_cur_ref``, i.e. ``T_ref_cur ← T_ref_cur exp(−δ)``, a
+    right increment of ``T_ref_cur`` expressed in the current camera. Jacobians (analytic, batched over pixels):
+    ``∂P/∂δ = [I | −[P]×]``, ``∂r_I/∂δ = gᵀ[I | −[P]×]`` with ``g = (∇I_cur)ᵀ ∂π/∂P``, i.e. ``(g, P × g)``;
+    ``∂r_D/∂δ`` the same with ``g = (∇D_cur)ᵀ ∂π/∂P − e_z``. A step is accepted when it lowers ``E`` (at the
+    iteration's scales), else ``μ`` grows ×10 and the step is retried. Levels run coarsest first.
+
+Intensity
+    Grey intensity is the **sRGB-encoded luminance**: ``Y = 0.2126 R + 0.7152 G + 0.0722 B`` computed in linear
+    light (uint8 input is sRGB-decoded first; float input is taken as linear light in [0, 1]), averaged down the
+    pyramid in linear light, then sRGB-encoded to ``[0, 1]`` float (``encoding="linear"`` keeps it linear). The
+    encoded scale has a more uniform noise level than linear light, which suits one robust scale per image.
+
+Pyramids
+    Level 0 is the input resolution; level ``l+1`` is the 2×2 block average of level ``l`` (odd last row/column
+    dropped), so ``fx' = fx / 2``, ``cx' = (cx + 0.5) / 2 − 0.5`` (:func:`pyramid_intrinsics`). Depth blocks
+    average only their valid (> 0) pixels and become invalid when none is valid or when the valid values spread
+    by more than ``DEPTH_BLOCK_MAX_SPREAD`` of their mean (a depth edge: no phantom surface in between).
+
+Failure detection (``TrackResult.ok``)
+    At the finest level: too few valid pixels (``min_valid_pixels``, ``min_valid_ratio``), too low an inlier ratio
+    (a pixel is an inlier when ``|r_I| ≤ inlier_photometric`` and, where it has a depth residual,
+    ``|r_D| ≤ inlier_depth_m + inlier_depth_rel · Z'``), too high a robust residual scale (``max_scale_photometric``,
+    ``max_scale_depth_m``), a non-finite or implausibly large motion (``max_translation_m``, ``max_rotation_deg``).
+
+The same :func:`track` serves frame-to-keyframe (``ref`` = a keyframe) and frame-to-model tracking (``ref`` = a
+frame rendered from the map at the predicted pose, depth 0 where the map is empty: those pixels are never
+selected). All tensors live on the frames' device (CPU or CUDA); the 8×8 solves run in float64 on the CPU.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..color import srgb8_to_linear
+from ..errors import BlurbenchError, ConfigError, DataFormatError
+from ..geometry import extrapolate_pose, invert_T, make_T, nearest_rotation, rotation_angle_deg, se3_exp
+
+log = logging.getLogger(__name__)
+
+DEPTH_BLOCK_MAX_SPREAD = 0.1  # a 2×2 depth block whose valid values spread by more than 10 % of their mean is a depth edge
+DEPTH_EDGE_MAX_STEP = 0.1  # neighbouring depths differing by more than 10 % of the depth: no depth residual there
+LUMA_WEIGHTS = (0.2126, 0.7152, 0.0722)  # Rec. 709 / sRGB primaries, applied to linear light
+KERNELS = ("huber", "student_t")
+_MAD_TO_SIGMA = 1.4826  # σ of a Gaussian from its median absolute deviation
+
+
+@dataclass
+class TrackingConfig:
+    """Options of :func:`track` (units in brackets; defaults tuned on 7-Scenes redkitchen and the demo scene at
+    320×240).
+
+    levels: pyramid levels used (1 = finest only) [count], default 3; ``prepare_frame`` must have built at least
+        that many.
+    iterations: Gauss–Newton/LM iterations per level, finest first [count], default (10, 15, 20) (a shorter
+        tuple repeats its last entry for further levels).
+    photometric_weight, depth_weight: λ_I and λ_D, weights of the normalised photometric and depth costs
+        [unitless], defaults 1.0 and 1.0 (0 switches a term off).
+    kernel: robust kernel, ``"huber"`` (default) or ``"student_t"``.
+    huber_k_photometric, huber_k_depth: Huber thresholds in units of the robust scale σ [σ], default 1.345
+        (95 % efficiency on Gaussian noise).
+    student_t_nu: degrees of freedom of the Student-t kernel [unitless], default 5.
+    sigma_floor_photometric, sigma_floor_depth_m: lower bounds of the robust scales [intensity], [m], defaults
+        1e-3 and 1e-4 (exact synthetic data would otherwise give σ → 0).
+    min_depth_m, max_depth_m: depth range used (reference pixels and current-frame samples) [m], defaults 0.1
+        and 8.0.
+    min_gradient: finest-level pixel selection threshold on the intensity gradient magnitude [intensity/pixel],
+        default 0.01 (≈ 2.5 sRGB codes per pixel).
+    max_pixels: the most reference pixels per level [count], default 6000; above it, high-gradient pixels
+        (≥ ``min_gradient``) fill 3/4 of the budget and a uniform subset of the others (which still carry the
+        depth term) the rest, both spatially uniform (strided).
+    affine_brightness: estimate the affine brightness ``(a, b)`` [bool], default True.
+    depth_noise_power: depth noise model ``σ_D(Z') = σ_D · Z'^p`` [unitless exponent p, Z' in m], default 0
+        (constant); 2 is the structured-light (Kinect) model, 1 a stereo-like one.
+    edge_margin_px: reference pixels within this many pixels (at their level) of a depth edge or hole are not
+        used [px], default 1: their back-projection is unreliable (mixed pixels, and on Kinect data the colour
+        and depth cameras are not registered).
+    lm_lambda_init, lm_lambda_max: initial and largest Levenberg–Marquardt damping μ (relative to diag H)
+        [unitless], defaults 1e-4 and 1e4.
+    tol_translation_m, tol_rotation_rad: a level converges when a step is smaller than both [m], [rad],
+        defaults 1e-5 and 1e-5.
+    min_valid_pixels: fewest finest-level pixels with a valid photometric residual for ``ok`` [count], default 300.
+    min_valid_ratio: smallest fraction of the selected pixels that land in the current image [0–1], default 0.3.
+    min_inlier_ratio: smallest inlier fraction for ``ok`` [0–1], default 0.5.
+    inlier_photometric: photometric inlier bound [intensity], default 0.1.
+    inlier_depth_m, inlier_depth_rel: depth inlier bound ``inlier_depth_m + inlier_depth_rel · Z'`` [m], [1/1],
+        defaults 0.03 and 0.02.
+    max_scale_photometric, max_scale_depth_m: largest robust residual scale (1.4826 · median |r|) at the
+        finest level's solution for ``ok`` [intensity], [m], defaults 0.05 and 0.05 (a robust statistic: the
+        raw RMS is dominated by occlusions and the unregistered depth edges of Kinect data).
+    max_translation_m, max_rotation_deg: largest plausible motion between the two frames for ``ok`` [m], [deg],
+        defaults 1.0 and 45.
+    """
+
+    levels: int = 3
+    iterations: tuple[int, ...] = (10, 15, 20)
+    photometric_weight: float = 1.0
+    depth_weight: float = 1.0
+    kernel: str = "huber"
+    huber_k_photometric: float = 1.345
+    huber_k_depth: float = 1.345
+    student_t_nu: float = 5.0
+    sigma_floor_photometric: float = 1e-3
+    sigma_floor_depth_m: float = 1e-4
+    min_depth_m: float = 0.1
+    max_depth_m: float = 8.0
+    min_gradient: float = 0.01
+    max_pixels: int = 6000
+    affine_brightness: bool = True
+    depth_noise_power: float = 0.0
+    edge_margin_px: int = 1
+    lm_lambda_init: float = 1e-4
+    lm_lambda_max: float = 1e4
+    tol_translation_m: float = 1e-5
+    tol_rotation_rad: float = 1e-5
+    min_valid_pixels: int = 300
+    min_valid_ratio: float = 0.3
+    min_inlier_ratio: float = 0.5
+    inlier_photometric: float = 0.1
+    inlier_depth_m: float = 0.03
+    inlier_depth_rel: float = 0.02
+    max_scale_photometric: float = 0.05
+    max_scale_depth_m: float = 0.05
+    max_translation_m: float = 1.0
+    max_rotation_deg: float = 45.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.iterations, int):
+            self.iterations = (self.iterations,)
+        self.iterations = tuple(int(v) for v in self.iterations)
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` naming the first invalid field."""
+        if self.levels < 1:
+            raise ConfigError(f"TrackingConfig.levels must be >= 1, got {self.levels}")
+        if not self.iterations or any(v < 0 for v in self.iterations):
+            raise ConfigError(f"TrackingConfig.iterations must be non-negative counts, got {self.iterations}")
+        if self.kernel not in KERNELS:
+            raise ConfigError(f"TrackingConfig.kernel must be one of {', '.join(KERNELS)}, not {self.kernel!r}")
+        if self.photometric_weight < 0 or self.depth_weight < 0 or self.photometric_weight + self.depth_weight <= 0:
+            raise ConfigError("TrackingConfig.photometric_weight and depth_weight must be >= 0 and not both 0, got "
+                              f"{self.photometric_weight}, {self.depth_weight}")
+        for name in ("huber_k_photometric", "huber_k_depth", "student_t_nu", "sigma_floor_photometric",
+                     "sigma_floor_depth_m", "lm_lambda_max", "inlier_photometric", "max_scale_photometric",
+                     "max_scale_depth_m"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"TrackingConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not 0 < self.min_depth_m < self.max_depth_m:
+            raise ConfigError(f"TrackingConfig depth range must satisfy 0 < min_depth_m < max_depth_m, got "
+                              f"{self.min_depth_m}, {self.max_depth_m}")
+        if self.max_pixels < 16:
+            raise ConfigError(f"TrackingConfig.max_pixels must be >= 16, got {self.max_pixels}")
+        for name in ("min_valid_ratio", "min_inlier_ratio"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(f"TrackingConfig.{name} must lie in [0, 1], got {getattr(self, name)}")
+
+    def iterations_at(self, level: int) -> int:
+        """Iterations at pyramid ``level`` (0 = finest)."""
+        return self.iterations[min(level, len(self.iterations) - 1)]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# robust kernels
+
+
+def robust_weights(x: torch.Tensor, kernel: str, k: float = 1.345, nu: float = 5.0) -> torch.Tensor:
+    """IRLS weights ``w(x) = ρ'(x) / x`` of normalised residuals ``x`` (any shape): Huber ``min(1, k/|x|)``,
+    Student-t ``(ν + 1) / (ν + x²)``."""
+    if kernel == "huber":
+        return torch.clamp(k / x.abs().clamp_min(1e-30), max=1.0)
+    if kernel == "student_t":
+        return (nu + 1.0) / (nu + x * x)
+    raise ConfigError(f"unknown robust kernel {kernel!r} (expected one of {', '.join(KERNELS)})")
+
+
+def robust_cost(x: torch.Tensor, kernel: str, k: float = 1.345, nu: float = 5.0) -> torch.Tensor:
+    """Robust cost ``ρ(x)`` of normalised residuals ``x`` (elementwise): Huber ``x²/2`` / ``k|x| − k²/2``,
+    Student-t ``(ν + 1)/2 · log(1 + x²/ν)``."""
+    if kernel == "huber":
+        a = x.abs()
+        return torch.where(a <= k, 0.5 * x * x, k * a - 0.5 * k * k)
+    if kernel == "student_t":
+        return 0.5 * (nu + 1.0) * torch.log1p(x * x / nu)
+    raise ConfigError(f"unknown robust kernel {kernel!r} (expected one of {', '.join(KERNELS)})")
+
+
+def robust_scale(r: torch.Tensor, floor: float) -> float:
+    """``max(1.4826 · median |r|, floor)`` of a residual vector (``floor`` when it is empty)."""
+    if r.numel() == 0:
+        return float(floor)
+    return max(_MAD_TO_SIGMA * float(r.abs().median()), float(floor))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# pyramids
+
+
+def pyramid_intrinsics(K: np.ndarray, level: int) -> np.ndarray:
+    """``[3, 3]`` intrinsics of pyramid ``level`` (each level halves the resolution with 2×2 block averaging):
+    ``f → f / 2``, ``c → (c + 0.5) / 2 − 0.5`` per level (pixel centres at integer coordinates)."""
+    K = np.asarray(K, dtype=np.float64).copy()
+    for _ in range(level):
+        K[0, 0] *= 0.5
+        K[1, 1] *= 0.5
+        K[0, 1] *= 0.5
+        K[0, 2] = (K[0, 2] + 0.5) * 0.5 - 0.5
+        K[1, 2] = (K[1, 2] + 0.5) * 0.5 - 0.5
+    return K
+
+
+def downsample_intensity(img: torch.Tensor) -> torch.Tensor:
+    """``[H, W]`` -> ``[H//2, W//2]`` 2×2 block mean (the odd last row/column is dropped)."""
+    H, W = img.shape
+    h, w = H // 2, W // 2
+    return img[: 2 * h, : 2 * w].reshape(h, 2, w, 2).mean(dim=(1, 3))
+
+
+def downsample_depth(depth_m: torch.Tensor, max_spread: float = DEPTH_BLOCK_MAX_SPREAD) -> torch.Tensor:
+    """``[H, W]`` depth (metres, 0 = invalid) -> ``[H//2, W//2]``: the mean of each 2×2 block's valid pixels; 0
+    where none is valid or where they spread by more than ``max_spread`` × their mean (a depth edge)."""
+    H, W = depth_m.shape
+    h, w = H // 2, W // 2
+    blk = depth_m[: 2 * h, : 2 * w].reshape(h, 2, w, 2).permute(0, 2, 1, 3).reshape(h, w, 4)
+    valid = blk > 0
+    n = valid.sum(-1)
+    mean = torch.where(valid, blk, torch.zeros_like(blk)).sum(-1) / n.clamp_min(1)
+    hi = torch.where(valid, blk, torch.full_like(blk, -math.inf)).amax(-1)
+    lo = torch.where(valid, blk, torch.full_like(blk, math.inf)).amin(-1)
+    ok = (n > 0) & ((hi - lo) <= max_spread * mean)
+    return torch.where(ok, mean, torch.zeros_like(mean))
+
+
+def _central_gradients(img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Central differences ``(∂/∂x, ∂/∂y)`` of ``[H, W]`` per pixel (replicated border: one-sided half
+    differences at the edges)."""
+    p = F.pad(img[None, None], (1, 1, 1, 1), mode="replicate")[0, 0]
+    gx = 0.5 * (p[1:-1, 2:] - p[1:-1, :-2])
+    gy = 0.5 * (p[2:, 1:-1] - p[:-2, 1:-1])
+    return gx, gy
+
+
+def _depth_gradients(depth: torch.Tensor, max_step: float = DEPTH_EDGE_MAX_STEP
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Central differences of depth and their validity mask ``[H, W]`` (float 0/1): valid where the pixel and
+    its four neighbours are valid and no neighbour differs by more than ``max_step`` × the pixel's depth (a
+    depth edge, where bilinear sampling would invent a surface); gradients are 0 elsewhere."""
+    valid = (depth > 0).to(depth.dtype)
+    p = F.pad(valid[None, None], (1, 1, 1, 1), value=0.0)[0, 0]
+    m = valid * p[1:-1, 2:] * p[1:-1, :-2] * p[2:, 1:-1] * p[:-2, 1:-1]
+    q = F.pad(depth[None, None], (1, 1, 1, 1), mode="replicate")[0, 0]
+    lim = max_step * depth
+    for nb in (q[1:-1, 2:], q[1:-1, :-2], q[2:, 1:-1], q[:-2, 1:-1]):
+        m = m * ((nb - depth).abs() <= lim).to(depth.dtype)
+    gx, gy = _central_gradients(depth)
+    return gx * m, gy * m, m
+
+
+def _srgb_encode(x: torch.Tensor) -> torch.Tensor:
+    """IEC 61966-2-1 encoding of linear light (clipped to [0, 1])."""
+    x = x.clamp(0.0, 1.0)
+    return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * x.clamp_min(1e-12).pow(1.0 / 2.4) - 0.055)
+
+
+@dataclass
+class TrackFrame:
+    """A frame prepared for :func:`track`: per-level pyramids (index 0 = finest), built once.
+
+    gray: ``[H_l, W_l]`` intensity in [0, 1] (``encoding``: ``"srgb"`` = sRGB-encoded luminance, or ``"linear"``);
+    depth: ``[H_l, W_l]`` metres, 0 = invalid (``None`` for a frame without depth: photometric term only);
+    grad_x, grad_y: intensity gradients [intensity / pixel];
+    K: ``[3, 3]`` float64 intrinsics per level (:func:`pyramid_intrinsics`);
+    stack: ``[1, 7, H_l, W_l]`` the channels sampled when this frame is the *current* one
+    (I, ∂I/∂x, ∂I/∂y, D, ∂D/∂x, ∂D/∂y, depth-gradient validity);
+    device, dtype: where and in what precision the tensors live.
+    """
+
+    gray: list[torch.Tensor]
+    depth: list[torch.Tensor] | None
+    grad_x: list[torch.Tensor]
+    grad_y: list[torch.Tensor]
+    K: list[np.ndarray]
+    stack: list[torch.Tensor]
+    encoding: str
+    device: torch.device
+    dtype: torch.dtype
+    _selection: dict[Any, Any] = field(default_factory=dict, repr=False)
+
+    @property
+    def levels(self) -> int:
+        return len(self.gray)
+
+    def shape(self, level: int = 0) -> tuple[int, int]:
+        """``(H, W)`` of ``level``."""
+        return tuple(self.gray[level].shape)  # type: ignore[return-value]
+
+
+def _to_linear_luminance(image: Any, where: str) -> np.ndarray | torch.Tensor:
+    """uint8 sRGB (grey or RGB) or float linear (grey or RGB) -> linear luminance ``[H, W]``."""
+    if isinstance(image, torch.Tensor):
+        if image.dtype == torch.uint8:
+            image = image.cpu().numpy()
+        else:
+            x = image
+            if x.dim() == 3:
+                if x.shape[-1] != 3:
+                    raise DataFormatError(where, f"colour image has shape {tuple(x.shape)}", expected="[H, W, 3] or [H, W]")
+                w = torch.tensor(LUMA_WEIGHTS, dtype=x.dtype, device=x.device)
+                x = (x * w).sum(-1)
+            elif x.dim() != 2:
+                raise DataFormatError(where, f"image has shape {tuple(x.shape)}", expected="[H, W, 3] or [H, W]")
+            return x
+    a = np.asarray(image)
+    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[-1] != 3):
+        raise DataFormatError(where, f"image has shape {a.shape}", expected="[H, W, 3] or [H, W]")
+    if a.dtype == np.uint8:
+        a = srgb8_to_linear(a)
+    elif not np.issubdtype(a.dtype, np.floating):
+        raise DataFormatError(where, f"image dtype {a.dtype}", expected="uint8 sRGB or float linear light")
+    if a.ndim == 3:
+        a = a @ np.asarray(LUMA_WEIGHTS, dtype=a.dtype)
+    return a
+
+
+def prepare_frame(image: Any, depth_m: Any, K: np.ndarray, levels: int = 3, device: str | torch.device | None = None,
+                  *, encoding: str = "srgb", dtype: torch.dtype = torch.float32) -> TrackFrame:
+    """Build the pyramids of one frame for :func:`track`.
+
+    image: ``[H, W, 3]`` or ``[H, W]``; uint8 = sRGB codes, float (numpy or torch) = linear light in [0, 1].
+    depth_m: ``[H, W]`` metres, 0 = invalid, or ``None`` (no depth: the frame can only be the current frame of
+        a photometric-only alignment).
+    K: ``[3, 3]`` intrinsics of ``image`` (pixels). levels: pyramid levels (≥ 1; each halves the resolution).
+    device: torch device (default: the image's when it is a tensor, else CPU). encoding: ``"srgb"`` (default,
+    sRGB-encoded luminance) or ``"linear"`` (linear luminance). dtype: ``torch.float32`` or ``torch.float64``.
+    """
+    where = "prepare_frame"
+    if encoding not in ("srgb", "linear"):
+        raise ConfigError(f"prepare_frame: encoding must be 'srgb' or 'linear', not {encoding!r}")
+    if dtype not in (torch.float32, torch.float64):
+        raise ConfigError(f"prepare_frame: dtype must be torch.float32 or torch.float64, not {dtype}")
+    if levels < 1:
+        raise ConfigError(f"prepare_frame: levels must be >= 1, got {levels}")
+    if device is None:
+        device = image.device if isinstance(image, torch.Tensor) else torch.device("cpu")
+    device = torch.device(device)
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise DataFormatError(where, f"K has shape {K.shape}", expected="[3, 3] intrinsic matrix")
+    lum = _to_linear_luminance(image, where)
+    lum_t = torch.as_tensor(np.ascontiguousarray(lum) if isinstance(lum, np.ndarray) else lum).to(device, dtype)
+    H, W = lum_t.shape
+    if min(H, W) >> (levels - 1) < 4:
+        raise ConfigError(f"prepare_frame: {levels} levels leave a coarsest level under 4 pixels for a {W}x{H} image")
+    depth_t = None
+    if depth_m is not None:
+        d = torch.as_tensor(np.ascontiguousarray(depth_m) if not isinstance(depth_m, torch.Tensor) else depth_m)
+        if tuple(d.shape) != (H, W):
+            raise DataFormatError(where, f"depth has shape {tuple(d.shape)} but the image is {H}x{W}",
+                                  expected="[H, W] depth in metres matching the image")
+        d = d.to(device, dtype)
+        depth_t = torch.where(torch.isfinite(d) & (d > 0), d, torch.zeros_like(d))
+
+    lin = [lum_t]
+    for _ in range(levels - 1):
+        lin.append(downsample_intensity(lin[-1]))
+    gray = [(_srgb_encode(x) if encoding == "srgb" else x.clamp(0.0, 1.0)).contiguous() for x in lin]
+    depths = None
+    if depth_t is not None:
+        depths = [depth_t]
+        for _ in range(levels - 1):
+            depths.append(downsample_depth(depths[-1]))
+    gxs, gys, stacks = [], [], []
+    for lvl, g in enumerate(gray):
+        gx, gy = _central_gradients(g)
+        gxs.append(gx)
+        gys.append(gy)
+        if depths is not None:
+            dx, dy, dm = _depth_gradients(depths[lvl])
+            dd = depths[lvl]
+        else:
+            dd = dx = dy = dm = torch.zeros_like(g)
+        stacks.append(torch.stack([g, gx, gy, dd, dx, dy, dm], 0)[None].contiguous())
+    return TrackFrame(gray=gray, depth=depths, grad_x=gxs, grad_y=gys,
+                      K=[pyramid_intrinsics(K, lvl) for lvl in range(levels)], stack=stacks, encoding=encoding,
+                      device=device, dtype=dtype)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# tracking
+
+
+@dataclass
+class TrackResult:
+    """Outcome of :func:`track`.
+
+    T_ref_cur: ``[4, 4]`` float64, pose of the current camera in the reference camera (``p_ref = T_ref_cur p_cur``;
+        ``T_wc_cur = T_wc_ref @ T_ref_cur``).
+    affine: ``(a, b)`` with ``I_cur ≈ a · I_ref + b``.
+    residual_rms: ``{"photometric": [per level], "depth": [per level]}``, RMS of the raw residuals (intensity, m)
+        at each level's solution, index 0 = finest (NaN where a level had none or was not run).
+    residual_scale: ``{"photometric": σ_I, "depth": σ_D}``, robust scales ``1.4826 · median |r|`` (intensity, m)
+        at the finest level's solution (NaN when there is none), the statistic the failure test uses.
+    inlier_ratio, valid_ratio: at the finest level (see the module docstring); valid_pixels: their count.
+    iterations: Gauss–Newton iterations per level (index 0 = finest); converged: the finest level met the step
+        tolerance. ok / reason: failure detection (``reason`` is ``""`` when ok).
+    information: ``[6, 6]`` float64 Gauss–Newton Hessian ``JᵀWJ`` of the normalised residuals at the solution,
+        the brightness parameters marginalised out (Schur complement), for the twist ``ε = (ρ, ω)`` of
+        ``T_ref_cur_true = T_ref_cur · exp(ε)`` (units 1/m², 1/rad²). Pixels are treated as independent, so it is
+        optimistic; scale it before mixing it with other kinds of edges.
+    time_s: wall-clock seconds of the call.
+    """
+
+    T_ref_cur: np.ndarray
+    affine: tuple[float, float]
+    residual_rms: dict[str, list[float]]
+    residual_scale: dict[str, float]
+    inlier_ratio: float
+    valid_ratio: float
+    valid_pixels: int
+    iterations: list[int]
+    converged: bool
+    ok: bool
+    reason: str
+    information: np.ndarray
+    time_s: float
+
+
+@dataclass
+class _Level:
+    """Selected reference pixels of one level: points ``X [N, 3]`` (reference camera, m) and intensities
+    ``I [N]``."""
+
+    X: torch.Tensor
+    I: torch.Tensor
+
+
+def _select_pixels(ref: TrackFrame, level: int, cfg: TrackingConfig) -> _Level:
+    """Reference pixels with depth in range; above ``max_pixels``, a strided subset favouring high gradients."""
+    key = (level, cfg.min_depth_m, cfg.max_depth_m, cfg.min_gradient, cfg.max_pixels, cfg.edge_margin_px)
+    hit = ref._selection.get(key)
+    if hit is not None:
+        return hit
+    d = ref.depth[level]  # type: ignore[index]
+    H, W = d.shape
+    valid = (d >= cfg.min_depth_m) & (d <= cfg.max_depth_m)
+    if cfg.edge_margin_px > 0:
+        # pixels within edge_margin_px of a depth edge or hole: their back-projection is unreliable
+        edge = 1.0 - ref.stack[level][:, 6:7]
+        r = int(cfg.edge_margin_px)
+        near_edge = F.max_pool2d(edge, 2 * r + 1, stride=1, padding=r)[0, 0] > 0
+        valid = valid & ~near_edge
+    idx = torch.nonzero(valid.reshape(-1))[:, 0]
+    if idx.numel() > cfg.max_pixels:
+        g = torch.sqrt(ref.grad_x[level] ** 2 + ref.grad_y[level] ** 2).reshape(-1)[idx]
+        thr = cfg.min_gradient * (2.0 ** level)  # a coarser pixel spans 2^l finer ones
+        hi, lo = idx[g >= thr], idx[g < thr]
+        n_hi = min(hi.numel(), (3 * cfg.max_pixels) // 4)
+        n_lo = min(lo.numel(), cfg.max_pixels - n_hi)
+        n_hi = min(hi.numel(), cfg.max_pixels - n_lo)
+
+        def strided(v: torch.Tensor, n: int) -> torch.Tensor:
+            if n >= v.numel():
+                return v
+            pos = torch.floor(torch.arange(n, device=v.device, dtype=torch.float64) * (v.numel() / n)).long()
+            return v[pos]
+
+        idx = torch.sort(torch.cat([strided(hi, n_hi), strided(lo, n_lo)])).values
+    K = ref.K[level]
+    u = (idx % W).to(ref.dtype)
+    v = torch.div(idx, W, rounding_mode="floor").to(ref.dtype)
+    z = d.reshape(-1)[idx]
+    X = torch.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+    out = _Level(X=X.contiguous(), I=ref.gray[level].reshape(-1)[idx].contiguous())
+    ref._selection[key] = out
+    return out
+
+
+@dataclass
+class _Eval:
+    """Residuals of one linearisation point (all ``[n]`` over the selected pixels; masks ``bool [n]``)."""
+
+    r_I: torch.Tensor
+    m_I: torch.Tensor
+    r_D: torch.Tensor
+    m_D: torch.Tensor
+    P: torch.Tensor
+    samples: torch.Tensor
+    Z: torch.Tensor
+    dscale: torch.Tensor  # depth-noise model Z'^p: r_D / dscale is the residual scaled to 1 m
+
+
+def _evaluate(sel: _Level, cur: TrackFrame, level: int, M: np.ndarray, ab: np.ndarray, cfg: TrackingConfig,
+              use_depth: bool) -> _Eval:
+    """Warp the reference points with ``M = T_cur_ref`` and compute both residuals and the sample stack."""
+    dev, dt = cur.device, cur.dtype
+    Mt = torch.as_tensor(M, dtype=dt, device=dev)
+    P = sel.X @ Mt[:3, :3].T + Mt[:3, 3]
+    Kc = cur.K[level]
+    H, W = cur.shape(level)
+    Z = P[:, 2]
+    zs = Z.clamp_min(1e-6)
+    u = Kc[0, 0] * P[:, 0] / zs + Kc[0, 2]
+    v = Kc[1, 1] * P[:, 1] / zs + Kc[1, 2]
+    inside = (Z > cfg.min_depth_m) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    grid = torch.stack([u * (2.0 / max(W - 1, 1)) - 1.0, v * (2.0 / max(H - 1, 1)) - 1.0], -1)
+    s = F.grid_sample(cur.stack[level], grid[None, None], mode="bilinear", padding_mode="border",
+                      align_corners=True)[0, :, 0]  # [7, n]
+    r_I = s[0] - (ab[0] * sel.I + ab[1])
+    m_I = inside
+    if use_depth:
+        Dc = s[3]
+        m_D = inside & (s[6] > 0.999) & (Dc >= cfg.min_depth_m) & (Dc <= cfg.max_depth_m)
+        r_D = Dc - Z
+    else:
+        m_D = torch.zeros_like(inside)
+        r_D = torch.zeros_like(r_I)
+    dscale = zs.pow(cfg.depth_noise_power) if cfg.depth_noise_power != 0 else torch.ones_like(zs)
+    return _Eval(r_I=r_I, m_I=m_I, r_D=r_D, m_D=m_D, P=P, samples=s, Z=Z, dscale=dscale)
+
+
+def _pose_jac(g: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
+    """``[n, 6]`` rows ``(g, P × g)`` for ``g [n, 3]`` (see the module docstring)."""
+    return torch.cat([g, torch.cross(P, g, dim=1)], 1)
+
+
+def _proj_grad(gu: torch.Tensor, gv: torch.Tensor, P: torch.Tensor, K: np.ndarray) -> torch.Tensor:
+    """``[n, 3]``: ``(gu, gv) · ∂π/∂P`` with ``∂π/∂P = [[fx/Z, 0, −fx X/Z²], [0, fy/Z, −fy Y/Z²]]``."""
+    iz = 1.0 / P[:, 2].clamp_min(1e-6)
+    A = gu * K[0, 0] * iz
+    B = gv * K[1, 1] * iz
+    C = -(A * P[:, 0] + B * P[:, 1]) * iz
+    return torch.stack([A, B, C], 1)
+
+
+class _Scales:
+    def __init__(self, sI: float, sD: float):
+        self.sI, self.sD = sI, sD
+
+
+def _cost(e: _Eval, sc: _Scales, cfg: TrackingConfig) -> float:
+    c = 0.0
+    if cfg.photometric_weight > 0 and bool(e.m_I.any()):
+        x = e.r_I[e.m_I] / sc.sI
+        c += cfg.photometric_weight * float(robust_cost(x, cfg.kernel, cfg.huber_k_photometric, cfg.student_t_nu).sum())
+    if cfg.depth_weight > 0 and bool(e.m_D.any()):
+        x = e.r_D[e.m_D] / (sc.sD * e.dscale[e.m_D])
+        c += cfg.depth_weight * float(robust_cost(x, cfg.kernel, cfg.huber_k_depth, cfg.student_t_nu).sum())
+    return c
+
+
+def _normal_equations(e: _Eval, sel: _Level, cur: TrackFrame, level: int, sc: _Scales, cfg: TrackingConfig
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """``(H [8, 8], g [8])`` over (δ, a, b) of the weighted normalised residuals (float64, CPU)."""
+    K = cur.K[level]
+    Hs = torch.zeros(8, 8, dtype=torch.float64)
+    gs = torch.zeros(8, dtype=torch.float64)
+    if cfg.photometric_weight > 0 and bool(e.m_I.any()):
+        m = e.m_I
+        s = e.samples[:, m]
+        P = e.P[m]
+        J = torch.empty(P.shape[0], 8, dtype=P.dtype, device=P.device)
+        J[:, :6] = _pose_jac(_proj_grad(s[1], s[2], P, K), P)
+        J[:, 6] = -sel.I[m]
+        J[:, 7] = -1.0
+        J = J / sc.sI
+        x = e.r_I[m] / sc.sI
+        w = cfg.photometric_weight * robust_weights(x, cfg.kernel, cfg.huber_k_photometric, cfg.student_t_nu)
+        Jd = J.double()
+        Hs += (Jd * w.double()[:, None]).T.matmul(Jd).cpu()
+        gs += Jd.T.matmul((w * x).double()).cpu()
+    if cfg.depth_weight > 0 and bool(e.m_D.any()):
+        m = e.m_D
+        s = e.samples[:, m]
+        P = e.P[m]
+        gvec = _proj_grad(s[4], s[5], P, K)
+        gvec[:, 2] -= 1.0
+        ds = sc.sD * e.dscale[m]
+        J6 = _pose_jac(gvec, P) / ds[:, None]
+        x = e.r_D[m] / ds
+        w = cfg.depth_weight * robust_weights(x, cfg.kernel, cfg.huber_k_depth, cfg.student_t_nu)
+        Jd = J6.double()
+        Hs[:6, :6] += (Jd * w.double()[:, None]).T.matmul(Jd).cpu()
+        gs[:6] += Jd.T.matmul((w * x).double()).cpu()
+    return Hs.numpy(), gs.numpy()
+
+
+def _rms(r: torch.Tensor, m: torch.Tensor) -> float:
+    return float(torch.sqrt((r[m] ** 2).mean())) if bool(m.any()) else float("nan")
+
+
+def track(ref: TrackFrame, cur: TrackFrame, T_ref_cur_init: np.ndarray | None = None,
+          cfg: TrackingConfig | None = None) -> TrackResult:
+    """Align ``cur`` to ``ref`` (see the module docstring for the model, the solver and the conventions).
+
+    ref: the reference frame (needs depth: its pixels are lifted to 3D); cur: the current frame (its depth feeds
+    the geometric term; without depth only the photometric term is used). Both from :func:`prepare_frame` on the
+    same device and dtype, with at least ``cfg.levels`` levels. T_ref_cur_init: ``[4, 4]`` initial guess
+    (default identity), e.g. the constant-velocity prediction. Returns a :class:`TrackResult`.
+    """
+    t0 = time.perf_counter()
+    cfg = cfg or TrackingConfig()
+    if ref.depth is None:
+        raise BlurbenchError("track: the reference frame has no depth; dense RGB-D tracking lifts reference pixels "
+                             "with their depth (prepare the keyframe or rendered frame with depth_m)")
+    nlev = cfg.levels
+    if ref.levels < nlev or cur.levels < nlev:
+        raise ConfigError(f"track: cfg.levels={nlev} but the frames have {ref.levels} and {cur.levels} pyramid "
+                          "levels; prepare them with levels >= cfg.levels")
+    if ref.device != cur.device or ref.dtype != cur.dtype:
+        raise ConfigError(f"track: frames on different devices/dtypes ({ref.device}/{ref.dtype} vs "
+                          f"{cur.device}/{cur.dtype})")
+    if ref.encoding != cur.encoding:
+        raise ConfigError(f"track: frames use different intensity encodings ({ref.encoding} vs {cur.encoding})")
+    T0 = np.eye(4) if T_ref_cur_init is None else np.asarray(T_ref_cur_init, dtype=np.float64)
+    if T0.shape != (4, 4) or not np.all(np.isfinite(T0)):
+        raise ConfigError(f"track: T_ref_cur_init must be a finite [4, 4] transform, got shape {T0.shape}")
+    dev_orth = float(np.abs(T0[:3, :3].T @ T0[:3, :3] - np.eye(3)).max())
+    if dev_orth > 1e-3 or np.linalg.det(T0[:3, :3]) <= 0:
+        raise ConfigError(f"track: T_ref_cur_init's rotation is not a rotation (|RᵀR − I| = {dev_orth:.2e})")
+    T0 = make_T(nearest_rotation(T0[:3, :3]), T0[:3, 3])  # rounding drift would otherwise compound in chains
+    M = invert_T(T0)  # T_cur_ref, the parameter the increments act on
+    ab = np.array([1.0, 0.0])
+    use_depth = cur.depth is not None and cfg.depth_weight > 0
+    n_par = 8 if cfg.affine_brightness else 6
+    rms_I = [float("nan")] * nlev
+    rms_D = [float("nan")] * nlev
+    iters = [0] * nlev
+    converged = False
+    info = np.zeros((6, 6))
+    last: _Eval | None = None
+    sel0: _Level | None = None
+    with torch.no_grad():
+        for level in range(nlev - 1, -1, -1):
+            sel = _select_pixels(ref, level, cfg)
+            if sel.X.shape[0] == 0:
+                continue
+            lam = cfg.lm_lambda_init
+            e = _evaluate(sel, cur, level, M, ab, cfg, use_depth)
+            level_conv = False
+            n_it = 0
+            while n_it < cfg.iterations_at(level):
+                n_it += 1
+                sc = _Scales(robust_scale(e.r_I[e.m_I], cfg.sigma_floor_photometric),
+                             robust_scale((e.r_D / e.dscale)[e.m_D], cfg.sigma_floor_depth_m) if use_depth else 1.0)
+                Hm, g = _normal_equations(e, sel, cur, level, sc, cfg)
+                Hm, g = Hm[:n_par, :n_par], g[:n_par]
+                if not np.any(Hm):
+                    break
+                c0 = _cost(e, sc, cfg)
+                accepted = False
+                while lam <= cfg.lm_lambda_max:
+                    A = Hm + lam * np.diag(np.diag(Hm)) + 1e-12 * np.eye(n_par)
+                    try:
+                        step = -np.linalg.solve(A, g)
+                    except np.linalg.LinAlgError:
+                        lam *= 10.0
+                        continue
+                    M_new = se3_exp(step[:6]) @ M
+                    ab_new = ab + (np.concatenate([step[6:], np.zeros(2 - len(step[6:]))]))
+                    e_new = _evaluate(sel, cur, level, M_new, ab_new, cfg, use_depth)
+                    if _cost(e_new, sc, cfg) <= c0:
+                        M, ab, e = M_new, ab_new, e_new
+                        lam = max(lam / 10.0, 1e-12)
+                        accepted = True
+                        break
+                    lam *= 10.0
+                if not accepted:
+                    level_conv = True  # no descent direction left at this level
+                    break
+                if (np.linalg.norm(step[:3]) < cfg.tol_translation_m and
+                        np.linalg.norm(step[3:6]) < cfg.tol_rotation_rad):
+                    level_conv = True
+                    break
+            iters[level] = n_it
+            rms_I[level] = _rms(e.r_I, e.m_I)
+            rms_D[level] = _rms(e.r_D, e.m_D) if use_depth else float("nan")
+            if level == 0:
+                converged = level_conv
+                last, sel0 = e, sel
+        scale_I = scale_D = float("nan")
+        if last is not None and sel0 is not None:
+            scale_I = robust_scale(last.r_I[last.m_I], 0.0) if bool(last.m_I.any()) else float("nan")
+            scale_D = robust_scale(last.r_D[last.m_D], 0.0) if use_depth and bool(last.m_D.any()) else float("nan")
+            sc = _Scales(robust_scale(last.r_I[last.m_I], cfg.sigma_floor_photometric),
+                         robust_scale((last.r_D / last.dscale)[last.m_D], cfg.sigma_floor_depth_m) if use_depth else 1.0)
+            Hm, _ = _normal_equations(last, sel0, cur, 0, sc, cfg)
+            Hm = Hm[:n_par, :n_par]
+            if n_par == 8:
+                Hpp, Hpa, Haa = Hm[:6, :6], Hm[:6, 6:], Hm[6:, 6:]
+                try:
+                    info = Hpp - Hpa @ np.linalg.solve(Haa, Hpa.T)
+                except np.linalg.LinAlgError:
+                    info = Hpp
+            else:
+                info = Hm
+            info = 0.5 * (info + info.T)
+
+    T_ref_cur = invert_T(M)
+    # failure detection at the finest level
+    reasons = []
+    n_sel = 0 if sel0 is None else int(sel0.X.shape[0])
+    if last is None:
+        valid_px, valid_ratio, inlier_ratio = 0, 0.0, 0.0
+        reasons.append("no reference pixel with valid depth at the finest level")
+    else:
+        valid_px = int(last.m_I.sum())
+        valid_ratio = valid_px / max(n_sel, 1)
+        inl = last.m_I & (last.r_I.abs() <= cfg.inlier_photometric)
+        if use_depth:
+            bound = cfg.inlier_depth_m + cfg.inlier_depth_rel * last.Z.abs()
+            inl = inl & (~last.m_D | (last.r_D.abs() <= bound))
+        inlier_ratio = float(inl.sum()) / max(valid_px, 1)
+        if valid_px < cfg.min_valid_pixels:
+            reasons.append(f"{valid_px} valid pixels < min_valid_pixels={cfg.min_valid_pixels}")
+        if valid_ratio < cfg.min_valid_ratio:
+            reasons.append(f"valid ratio {valid_ratio:.2f} < min_valid_ratio={cfg.min_valid_ratio}")
+        if inlier_ratio < cfg.min_inlier_ratio:
+            reasons.append(f"inlier ratio {inlier_ratio:.2f} < min_inlier_ratio={cfg.min_inlier_ratio}")
+        if scale_I > cfg.max_scale_photometric:
+            reasons.append(f"photometric residual scale {scale_I:.3f} > max_scale_photometric="
+                           f"{cfg.max_scale_photometric}")
+        if use_depth and scale_D > cfg.max_scale_depth_m:
+            reasons.append(f"depth residual scale {scale_D:.3f} m > max_scale_depth_m={cfg.max_scale_depth_m}")
+    if not np.all(np.isfinite(T_ref_cur)):
+        reasons.append("non-finite pose")
+    else:
+        dt = float(np.linalg.norm(T_ref_cur[:3, 3]))
+        dr = rotation_angle_deg(T_ref_cur[:3, :3])
+        if dt > cfg.max_translation_m:
+            reasons.append(f"translation {dt:.3f} m > max_translation_m={cfg.max_translation_m}")
+        if dr > cfg.max_rotation_deg:
+            reasons.append(f"rotation {dr:.1f} deg > max_rotation_deg={cfg.max_rotation_deg}")
+    return TrackResult(T_ref_cur=T_ref_cur, affine=(float(ab[0]), float(ab[1])),
+                       residual_rms={"photometric": rms_I, "depth": rms_D},
+                       residual_scale={"photometric": scale_I, "depth": scale_D}, inlier_ratio=inlier_ratio,
+                       valid_ratio=valid_ratio, valid_pixels=valid_px, iterations=iters, converged=converged,
+                       ok=not reasons, reason="; ".join(reasons), information=info,
+                       time_s=time.perf_counter() - t0)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# sequence helpers
+
+
+def resize_depth(depth_m: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``[H, W]`` depth (m, 0 = invalid) -> ``[height, width]``: repeated valid-aware 2×2 block means
+    (:func:`downsample_depth`) for power-of-two reductions, nearest neighbour otherwise (never averaging invalid
+    pixels into valid ones)."""
+    d = np.asarray(depth_m, dtype=np.float32)
+    H, W = d.shape
+    if (W, H) == (width, height):
+        return d
+    t = torch.from_numpy(np.ascontiguousarray(d))
+    while t.shape[1] // 2 >= width and t.shape[0] // 2 >= height and t.shape[1] % 2 == 0 and t.shape[0] % 2 == 0:
+        t = downsample_depth(t)
+    d = t.numpy()
+    if d.shape != (height, width):
+        d = cv2.resize(d, (width, height), interpolation=cv2.INTER_NEAREST)
+    return d
+
+
+def frame_arrays(frame: Any, width: int | None = None, height: int | None = None
+                 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """A dataset frame at ``width × height`` (default: native): ``(rgb_linear [h, w, 3] float32 linear light,
+    depth_m [h, w] float32 m or None, K [3, 3] float64)``. Colour is resized by area averaging in linear light,
+    depth by :func:`resize_depth`, intrinsics by ``Intrinsics.scaled``."""
+    k = frame.intrinsics
+    w = k.width if width is None else int(width)
+    h = k.height if height is None else int(height)
+    rgb = frame.rgb_linear()
+    if rgb.shape[:2] != (h, w):
+        rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+    d = frame.depth_m()
+    if d is not None:
+        d = resize_depth(d, w, h)
+    return rgb, d, k.scaled(w, h).K
+
+
+def predict_constant_velocity(T_prev2: np.ndarray | None, T_prev: np.ndarray, t_prev2: float | None, t_prev: float,
+                t_cur: float) -> np.ndarray:
+    """Constant-velocity prediction of ``T_wc`` at ``t_cur`` from the last two poses (the last pose when
+    there is only one)."""
+    if T_prev2 is None or t_prev2 is None or t_prev <= t_prev2:
+        return T_prev
+    return extrapolate_pose(T_prev2, T_prev, 1.0 + (t_cur - t_prev) / (t_prev - t_prev2))
+
+
+def chain_odometry(seq: Any, cfg: TrackingConfig | None = None, width: int = 320, height: int = 240,
+                   max_frames: int | None = None, device: str | torch.device | None = None,
+                   stats: dict[str, Any] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Frame-to-frame dense RGB-D odometry over ``seq`` (a :class:`blurbench.datasets.Sequence` with depth).
+
+    Every frame is tracked against the previous one at ``width × height`` with the constant-velocity prediction
+    as the initial guess; a failed step (``ok == False``) takes the prediction instead. The trajectory starts at
+    the first frame's ground-truth pose when it has one (identity otherwise). Returns ``(timestamps_s [N],
+    T_wc [N, 4, 4] float64)``. ``stats`` (optional dict) receives ``frames``, ``failures``, ``seconds_per_frame``
+    (preparation + tracking), ``track_seconds_mean`` and the per-step ``ok`` list.
+    """
+    cfg = cfg or TrackingConfig()
+    n = len(seq) if max_frames is None else min(len(seq), int(max_frames))
+    if n == 0:
+        raise BlurbenchError("chain_odometry: the sequence has no frames")
+    if not seq[0].has_depth:
+        raise BlurbenchError(f"chain_odometry: sequence {getattr(seq, 'name', '?')} has no depth; dense RGB-D "
+                             "odometry needs depth for every frame")
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    ts = np.array([seq[i].timestamp_s for i in range(n)], dtype=np.float64)
+    T = np.zeros((n, 4, 4))
+    T[0] = seq[0].T_wc if seq[0].T_wc is not None else np.eye(4)
+    oks: list[bool] = []
+    t_track = 0.0
+    t_start = time.perf_counter()
+    rgb, d, K = frame_arrays(seq[0], width, height)
+    prev = prepare_frame(rgb, d, K, cfg.levels, dev)
+    for i in range(1, n):
+        rgb, d, K = frame_arrays(seq[i], width, height)
+        if d is None:
+            raise BlurbenchError(f"chain_odometry: frame {i} of {getattr(seq, 'name', '?')} has no depth")
+        cur = prepare_frame(rgb, d, K, cfg.levels, dev)
+        pred = predict_constant_velocity(T[i - 2] if i >= 2 else None, T[i - 1], ts[i - 2] if i >= 2 else None, ts[i - 1], ts[i])
+        init = invert_T(T[i - 1]) @ pred
+        res = track(prev, cur, init, cfg)
+        t_track += res.time_s
+        oks.append(res.ok)
+        if res.ok:
+            T[i] = T[i - 1] @ res.T_ref_cur
+        else:
+            log.debug("chain_odometry: frame %d: tracking failed (%s); constant velocity", i, res.reason)
+            T[i] = pred
+        T[i, :3, :3] = nearest_rotation(T[i, :3, :3])  # keep the chained product exactly rigid
+        prev = cur
+    total = time.perf_counter() - t_start
+    if stats is not None:
+        stats.update({"frames": n, "failures": int(sum(not o for o in oks)), "ok": oks,
+                      "seconds_per_frame": total / max(n - 1, 1), "track_seconds_mean": t_track / max(n - 1, 1)})
+    return ts, T

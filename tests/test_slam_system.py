@@ -1,0 +1,149 @@
+"""The SLAM loop end to end on short demo sequences: outputs, accuracy bound, ablations, resume, failed frames."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from blurbench.config import build_config
+from blurbench.datasets import open_sequence
+from blurbench.errors import ConfigError, DataMissingError
+from blurbench.geometry import extrapolate_pose
+from blurbench.slam import DemoInput, SlamConfig, SlamSystem, open_slam_input, run_slam
+from blurbench.slam.gaussians import read_gaussian_ply
+
+FAST = {"width": 160, "height": 120, "final_iterations": 30, "global_iterations": 10, "threads": 2,
+        "mapping.iterations": 15}
+
+
+def _cfg(**kw) -> SlamConfig:
+    return build_config(SlamConfig, FAST, kw)
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    """One run on 14 blurred demo frames at 160x120 (blur synthesized into a private cache)."""
+    import os
+
+    root = tmp_path_factory.mktemp("slam")
+    old = os.environ.get("BLURBENCH_CACHE")
+    os.environ["BLURBENCH_CACHE"] = str(root / "cache")
+    try:
+        seq = open_slam_input("demo", root / "out", 160, 120, DemoInput(frames=14, blur="mixed"), progress=False)
+        res = run_slam(seq, _cfg(), root / "out", progress=False)
+    finally:
+        if old is None:
+            os.environ.pop("BLURBENCH_CACHE", None)
+        else:
+            os.environ["BLURBENCH_CACHE"] = old
+    return seq, res
+
+
+def test_end_to_end_outputs_and_accuracy(demo_run):
+    seq, res = demo_run
+    out = res.out_dir
+    for name in ("trajectory.txt", "keyframes.txt", "map.ply", "frames.csv", "runtime.json", "config.yaml",
+                 "metrics.json", "trajectory_top.png"):
+        assert (out / name).is_file(), name
+    assert not (out / "checkpoint.pt").exists()  # removed after a finished run
+    traj = np.loadtxt(out / "trajectory.txt")
+    assert traj.shape == (len(seq), 8)
+    assert np.allclose(traj[:, 0], seq.timestamps_s, atol=1e-6)
+    rows = list(csv.DictReader(open(out / "frames.csv")))
+    assert len(rows) == len(seq) and {r["class"] for r in rows} <= {"sharp", "deblurred", "failed"}
+    assert sum(int(r["keyframe"]) for r in rows) == res.keyframes == len(np.loadtxt(out / "keyframes.txt", ndmin=2))
+    ply = read_gaussian_ply(out / "map.ply")
+    assert len(ply["means"]) == res.gaussians > 1000 and np.isfinite(ply["means"]).all()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["ate_rmse_m"] < 0.02  # 14 frames of fast fr1_desk motion, partly blurred, at 160x120
+    assert m["keyframes"]["ate_rmse_m"] < 0.02
+    assert m["psnr_db"] > 18 and m["renders"]["count"] == res.keyframes
+    rt = json.loads((out / "runtime.json").read_text())
+    assert rt["frames"] == len(seq) and rt["peak_rss_mb"] > 0 and {"mapping", "track", "route"} <= set(rt["stage_s"])
+    assert len(list((out / "renders").glob("*.png"))) == res.keyframes
+
+
+def test_ablation_modes_route_as_documented(tmp_path):
+    seq = open_sequence("demo:160x120", num_frames=6)
+    off = run_slam(seq, _cfg(blur_handling="off", final_iterations=0), tmp_path / "off", progress=False)
+    classes = {r["class"] for r in csv.DictReader(open(off.out_dir / "frames.csv"))}
+    assert classes == {"sharp"}
+    allb = run_slam(seq, _cfg(blur_handling="all", final_iterations=0, deblur_iterations=3), tmp_path / "all",
+                    progress=False)
+    rows = list(csv.DictReader(open(allb.out_dir / "frames.csv")))
+    assert "sharp" not in {r["class"] for r in rows[1:]}  # no detector: every frame after the first is deblurred
+    assert all(r["detector_score"] == "" for r in rows)
+
+
+def test_failed_frames_are_extrapolated_not_tracked(tmp_path, monkeypatch):
+    seq = open_sequence("demo:160x120", num_frames=6)
+    sysm = SlamSystem(seq, _cfg(final_iterations=0), tmp_path / "o", progress=False)
+    real_route = sysm.router.route
+
+    def route(rgb, *a, **k):
+        d = real_route(rgb, *a, **k)
+        if len(sysm.records) == 4:  # the fifth frame "fails"
+            d.frame_class = "failed"
+        return d
+
+    monkeypatch.setattr(sysm.router, "route", route)
+    sysm.run()
+    ts, T = sysm.trajectory()
+    rec = sysm.records[4]
+    assert rec.frame_class == "failed" and not rec.tracked
+    # its pose is the constant-velocity extrapolation of the two before it (estimated poses, as they were then;
+    # no loop or global correction changed keyframe poses between: final_iterations=0 and no loop in 6 frames)
+    assert np.allclose(T[4], extrapolate_pose(T[2], T[3], 2.0), atol=2e-3)
+
+
+def test_interrupt_writes_checkpoint_and_resume_finishes(tmp_path, monkeypatch):
+    seq = open_sequence("demo:160x120", num_frames=8)
+    cfg = _cfg(final_iterations=0, checkpoint_every=1)
+    sysm = SlamSystem(seq, cfg, tmp_path / "o", progress=False)
+    real_step = sysm.step
+
+    def step(k):
+        if k == 5:
+            raise KeyboardInterrupt
+        return real_step(k)
+
+    monkeypatch.setattr(sysm, "step", step)
+    res = sysm.run()
+    assert res.interrupted and res.frames == 5
+    assert (tmp_path / "o" / "checkpoint.pt").is_file()
+    assert len(np.loadtxt(tmp_path / "o" / "trajectory.txt")) == 5  # what was estimated so far
+    with pytest.raises(ConfigError, match="--resume"):
+        SlamSystem(seq, cfg, tmp_path / "o", progress=False).run()
+    with pytest.raises(ConfigError, match="another sequence or configuration"):
+        SlamSystem(seq, _cfg(final_iterations=0, checkpoint_every=1, seed=3), tmp_path / "o",
+                   progress=False).run(resume=True)
+    done = SlamSystem(seq, cfg, tmp_path / "o", progress=False).run(resume=True)
+    assert not done.interrupted and done.frames == 8
+    traj = np.loadtxt(tmp_path / "o" / "trajectory.txt")
+    assert len(traj) == 8 and not (tmp_path / "o" / "checkpoint.pt").exists()
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["ate_rmse_m"] < 0.02
+
+
+def test_sequence_without_depth_is_a_clear_error(tmp_path):
+    from blurbench.io import write_image
+
+    folder = tmp_path / "imgs"
+    seq = open_sequence("demo:64x48", num_frames=3)
+    for i in range(3):
+        write_image(folder / f"{i:04d}.png", seq[i].rgb())
+    with pytest.raises(DataMissingError, match="no depth") as e:
+        SlamSystem(open_sequence(str(folder)), _cfg(), tmp_path / "o", progress=False)
+    assert "--depth-prior" in str(e.value)
+
+
+def test_config_validation_and_nested_sections():
+    cfg = build_config(SlamConfig, {"tracking.levels": 2, "mapping": {"window": 4}, "loop.min_inliers": 30})
+    assert cfg.tracking.levels == 2 and cfg.mapping.window == 4 and cfg.loop.min_inliers == 30
+    with pytest.raises(ConfigError, match="blur_handling"):
+        build_config(SlamConfig, {"blur_handling": "sometimes"})
+    with pytest.raises(ConfigError, match="mapping"):
+        build_config(SlamConfig, {"mapping.windoww": 3})
