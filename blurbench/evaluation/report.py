@@ -50,6 +50,10 @@ TRACKED = {"ate_rmse_m": "lower", "rpe_trans_rmse_m": "lower", "rpe_rot_rmse_deg
            "ssim": "higher", "num_associated": "higher"}
 DEFAULT_TOL = {"ate_rmse_m": 1e-6, "rpe_trans_rmse_m": 1e-6, "rpe_rot_rmse_deg": 1e-4, "psnr_db": 0.05,
                "ssim": 1e-3, "num_associated": 0}
+RUN_TOL = {"ate_rmse_m": 3e-3, "rpe_trans_rmse_m": 3e-3, "rpe_rot_rmse_deg": 0.3, "psnr_db": 0.5, "ssim": 0.01,
+           "num_associated": 0}
+"""Tolerances of entries produced by running a system (``slam/...``): optimisation results move slightly with
+thread counts and floating-point summation order, unlike the exact evaluations above."""
 
 
 @dataclass
@@ -197,7 +201,8 @@ def write_leaderboard(entries: list[Entry], out_dir: str | Path) -> tuple[Path, 
 def make_baseline(entries: list[Entry]) -> dict[str, dict[str, dict[str, Any]]]:
     base: dict[str, dict[str, dict[str, Any]]] = {}
     for e in entries:
-        figs = {k: {"value": e.metrics[k], "tol": DEFAULT_TOL[k], "better": better} for k, better in TRACKED.items()
+        tol = RUN_TOL if e.name.startswith("slam/") else DEFAULT_TOL
+        figs = {k: {"value": e.metrics[k], "tol": tol[k], "better": better} for k, better in TRACKED.items()
                 if isinstance(e.metrics.get(k), (int, float))}
         if figs:
             base[e.name] = figs

@@ -38,13 +38,16 @@ class GrowthConfig:
     stride: int = 1
     """Seed one Gaussian per ``stride x stride`` pixel block (at the mapping resolution). 1 (a Gaussian per pixel)
     is what fine texture needs: on the demo scene one sharp 320x240 view reaches 34.8 dB in 100 iterations from
-    stride 1 against 28.1 dB from stride 2, at twice the cost per iteration."""
+    stride 1 against 28.1 dB from stride 2 (scale_factor 1), at twice the cost per iteration."""
     init_opacity: float = 0.7
     """Initial opacity of a new Gaussian (sigmoid of its logit)."""
-    scale_factor: float = 1.0
-    """Initial isotropic scale = ``scale_factor · stride · depth / f`` (m): the footprint of the seeding block."""
-    alpha_below: float = 0.95
-    """Seed only where the map's rendered alpha is below this (holes) ..."""
+    scale_factor: float = 0.6
+    """Initial isotropic scale = ``scale_factor · stride · depth / f`` (m), a fraction of the seeding block's
+    footprint (on one sharp demo view, 100 iterations from stride 1: 37.6 dB with 0.6 against 34.8 dB with 1.0,
+    and 20 % less time per iteration: less overlap per pixel)."""
+    alpha_below: float = 0.6
+    """Seed only where the map's rendered alpha is below this (holes) ... (demo, 90 frames: 0.6 gives 261k
+    Gaussians, 0.52 frames/s, 27.98 dB; 0.95 gives 332k, 0.40 frames/s, 28.23 dB)"""
     depth_error_m: float = 0.05
     """... or where the observed depth is closer than the rendered one by more than this plus 2 % of the depth
     (something new in front of the map)."""

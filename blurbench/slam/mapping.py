@@ -43,7 +43,7 @@ from .gaussians import GaussianMap
 class MappingConfig:
     """Optimisation settings (learning rates are Adam step sizes in the parameter's units)."""
 
-    iterations: int = 40
+    iterations: int = 30
     """Iterations per new keyframe."""
     window: int = 10
     """Keyframes in the sliding window (the newest ones)."""
