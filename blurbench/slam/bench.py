@@ -4,7 +4,8 @@ test). Every configuration runs in a fresh child process so that its peak memory
 Rows (JSON): ``{"sequence", "system", "frames", "ate_rmse_m", "ate_kf_rmse_m", "psnr_db", "ssim", "fps",
 "peak_rss_mb", "classes", ...}`` for
 
-- the demo scene with synthesized mixed blur: ours (detector routing, fixed and relative thresholds),
+- the demo scene with synthesized mixed blur: ours (detector routing with the default relative threshold and with
+  the detector's fixed calibrated one),
   ``--blur-handling off``, ``--blur-handling all``, and OpenCV's RGB-D odometry chained frame to frame;
 - ``7scenes_redkitchen`` (500 real frames, when ``shared_data`` has it): ours and OpenCV's odometry;
 
@@ -98,7 +99,8 @@ def bench_slam(shared_data: str | Path | None = None, demo_frames: int = 90, kit
         base["threads"] = threads
     demo = {"frames": demo_frames, "blur": "mixed"}
     rows = []
-    demo_runs = [("ours", "detector/fixed", {}), ("ours", "detector/relative", {"threshold": "relative"}),
+    demo_runs = [("ours", "detector/relative", {"threshold": "relative"}),
+                 ("ours", "detector/fixed", {"threshold": "fixed"}),
                  ("ours", "blur-handling off", {"blur_handling": "off"}),
                  ("ours", "blur-handling all", {"blur_handling": "all"}),
                  ("opencv", "cv2.Odometry RGB-D (frame to frame)", {})]
@@ -116,7 +118,7 @@ def bench_slam(shared_data: str | Path | None = None, demo_frames: int = 90, kit
     kitchen = shared / "7scenes_redkitchen" if shared else None
     if kitchen is not None and kitchen.is_dir():
         opts = {**base, "max_frames": kitchen_frames}
-        for kind, label in (("ours", "detector/fixed"), ("opencv", "cv2.Odometry RGB-D (frame to frame)")):
+        for kind, label in (("ours", "detector/relative"), ("opencv", "cv2.Odometry RGB-D (frame to frame)")):
             row = _isolated(kind, str(kitchen), str(work / f"kitchen-{kind}"), opts, None)
             rows.append({"sequence": f"7scenes_redkitchen ({kitchen_frames} frames)", "system": label, **row})
     rows.append(_targets(rows))
@@ -131,7 +133,8 @@ def _targets(rows: list[dict]) -> dict[str, Any]:
         return None
 
     cv = "cv2.Odometry RGB-D (frame to frame)"
-    d_ate, d_psnr = get("demo", "detector/fixed", "ate_rmse_m"), get("demo", "detector/fixed", "psnr_db")
+    ours = "detector/relative"  # the default configuration
+    d_ate, d_psnr = get("demo", ours, "ate_rmse_m"), get("demo", ours, "psnr_db")
     checks: dict[str, Any] = {}
 
     def check(name, ok_value):
@@ -139,15 +142,15 @@ def _targets(rows: list[dict]) -> dict[str, Any]:
 
     check("demo ATE <= 1.5 cm", None if d_ate is None else d_ate <= 0.015)
     check("demo keyframe PSNR >= 28 dB", None if d_psnr is None else d_psnr >= 28.0)
-    k_ate = get("7scenes", "detector/fixed", "ate_rmse_m")
+    k_ate = get("7scenes", ours, "ate_rmse_m")
     check("redkitchen ATE <= 5 cm", None if k_ate is None else k_ate <= 0.05)
     for seq in ("demo", "7scenes"):
-        a, b = get(seq, "detector/fixed", "ate_rmse_m"), get(seq, cv, "ate_rmse_m")
+        a, b = get(seq, ours, "ate_rmse_m"), get(seq, cv, "ate_rmse_m")
         check(f"{seq}: ATE below cv2.Odometry", None if a is None or b is None else a < b)
     off_ate, off_psnr = get("demo", "blur-handling off", "ate_rmse_m"), get("demo", "blur-handling off", "psnr_db")
     check("blur handling vs off: lower ATE", None if d_ate is None or off_ate is None else d_ate < off_ate)
     check("blur handling vs off: higher PSNR", None if d_psnr is None or off_psnr is None else d_psnr > off_psnr)
-    f_det, f_all = get("demo", "detector/fixed", "fps"), get("demo", "blur-handling all", "fps")
+    f_det, f_all = get("demo", ours, "fps"), get("demo", "blur-handling all", "fps")
     all_psnr = get("demo", "blur-handling all", "psnr_db")
     check("routing vs all: >= 1.5x faster", None if f_det is None or f_all is None else f_det >= 1.5 * f_all)
     check("routing vs all: PSNR not lower", None if d_psnr is None or all_psnr is None else d_psnr >= all_psnr - 0.05)

@@ -54,7 +54,10 @@ class SlamConfig:
                                             "image, sharp render; the paper's routing) or blur_model (the "
                                             "observation, through n_sub virtual sub-frames along the exposure)")
     n_sub: int = _f(3, "virtual sub-frames rendered per modelled-blur frame (paper: 3; authors: 5 TUM, 7 Replica)")
-    refine_with_map: bool = _f(True, "refine every tracked pose against a render of the map (frame-to-model)")
+    refine_with_map: bool = _f(False, "refine every tracked pose against a render of the map (frame-to-model); "
+                                      "off by default: measured, it raised the ATE (demo, 30 frames: 0.16 vs "
+                                      "0.07 cm; redkitchen, 150 frames: 1.85 vs 1.46 cm), because the map's "
+                                      "renders carry its own errors into every frame")
     keyframe_translation_m: float = _f(0.06, "new keyframe after this much translation from the last one (m)")
     keyframe_rotation_deg: float = _f(6.0, "... or this much rotation (degrees)")
     keyframe_overlap: float = _f(0.7, "... or when less than this fraction of the frame's valid pixels re-project "
