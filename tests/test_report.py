@@ -67,5 +67,5 @@ def test_committed_baseline_matches_committed_suite():
     root = Path(__file__).resolve().parents[1]
     suite = yaml.safe_load((root / "reports" / "suite.yaml").read_text())
     base = json.loads((root / "reports" / "baseline.json").read_text())
-    scored = {j["name"] for j in suite["jobs"] if j["kind"] in ("eval", "synthesize")}
+    scored = {j["name"] for j in suite["jobs"] if j["kind"] in ("eval", "synthesize", "slam")}
     assert scored == set(base)  # every scored job is tracked; rank jobs add tables, not tracked figures

@@ -24,7 +24,7 @@ def test_seeding_back_projects_onto_the_depth():
     rgb, depth, K = _plane_frame()
     T_wc = make_T(rotation_exp(np.array([0.1, -0.2, 0.05])), np.array([0.3, -0.1, 1.0]))
     m = GaussianMap()
-    n = m.add_from_rgbd(rgb, depth, K, torch.as_tensor(T_wc), 0, None, GrowthConfig(stride=4))
+    n = m.add_from_rgbd(rgb, depth, K, torch.as_tensor(T_wc), 0, None, GrowthConfig(stride=4, scale_factor=1.0))
     assert n == (48 // 4) * (64 // 4) == len(m)
     # every Gaussian lies at depth 2 in the camera and projects onto its seeding pixel centre
     p_c = (m.means.double() - torch.as_tensor(T_wc[:3, 3])) @ torch.as_tensor(T_wc[:3, :3])
@@ -32,8 +32,11 @@ def test_seeding_back_projects_onto_the_depth():
     u = K[0, 0] * p_c[:, 0] / p_c[:, 2] + K[0, 2]
     off = (u - 2) / 4
     assert torch.allclose(off, off.round(), atol=1e-4)
-    # the scale is the footprint of a 4x4 block at 2 m
+    # the scale is the footprint of a 4x4 block at 2 m (scale_factor 1), and scales with scale_factor
     assert torch.allclose(m.log_scales.exp(), torch.full((n, 3), 4 * 2.0 / 50.0), rtol=1e-5)
+    m2 = GaussianMap()
+    m2.add_from_rgbd(rgb, depth, K, torch.as_tensor(T_wc), 0, None, GrowthConfig(stride=4, scale_factor=0.6))
+    assert torch.allclose(m2.log_scales.exp(), 0.6 * m.log_scales.exp(), rtol=1e-5)
 
 
 def test_seed_mask_only_where_the_map_is_empty_or_behind():

@@ -147,3 +147,15 @@ def test_config_validation_and_nested_sections():
         build_config(SlamConfig, {"blur_handling": "sometimes"})
     with pytest.raises(ConfigError, match="mapping"):
         build_config(SlamConfig, {"mapping.windoww": 3})
+
+
+def test_cli_slam_runs_and_prints_its_evaluation(tmp_path, monkeypatch, capsys):
+    from blurbench.cli import main
+
+    monkeypatch.setenv("BLURBENCH_CACHE", str(tmp_path / "cache"))
+    rc = main(["-q", "slam", "--seq", "demo", "--demo-frames", "6", "--width", "96", "--height", "72",
+               "--final-iterations", "5", "--set", "mapping.iterations=5", "--out", str(tmp_path / "o")])
+    out = capsys.readouterr().out
+    assert rc == 0 and "ATE RMSE" in out and "keyframe PSNR" in out
+    assert (tmp_path / "o" / "metrics.json").is_file()
+    assert main(["-q", "slam", "--seq", "demo", "--blur-handling", "maybe", "--out", str(tmp_path / "x")]) == 2
