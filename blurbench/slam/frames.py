@@ -34,11 +34,6 @@ class SlamFrame:
     """Keyframes: the tracker's pyramid of ``track_image`` (built on first use)."""
 
 
-def processing_intrinsics(intr: Intrinsics, width: int, height: int) -> Intrinsics:
-    """``intr`` scaled to ``width x height`` (distortion coefficients kept: they are in normalised coordinates)."""
-    return intr.scaled(width, height)
-
-
 class FrameLoader:
     """Loads frames at ``width x height``: area-resampled colour, nearest-neighbour depth (no mixing of invalid
     pixels into valid ones), OpenCV undistortion (bilinear colour, nearest depth) when the camera has distortion
@@ -47,7 +42,7 @@ class FrameLoader:
 
     def __init__(self, width: int, height: int, intrinsics: Intrinsics, depth_prior=None, sequence_name: str = ""):
         self.width, self.height = int(width), int(height)
-        self.intr = processing_intrinsics(intrinsics, width, height)
+        self.intr = intrinsics.scaled(width, height)  # distortion kept: it is in normalised coordinates
         self.K = self.intr.K
         self.depth_prior = depth_prior
         self.sequence_name = sequence_name

@@ -25,6 +25,7 @@ correction carries them along: ``T_wc(frame) = T_wc(keyframe) · T_kf_frame``.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import platform
@@ -116,20 +117,21 @@ def _photometric_rms(res) -> float:
 
 
 class _Stopwatch:
+    """Seconds spent per stage over the run (``runtime.json``'s ``stage_s``)."""
+
     def __init__(self):
         self.totals: dict[str, float] = {}
 
+    def add(self, name: str, seconds: float) -> None:
+        self.totals[name] = self.totals.get(name, 0.0) + seconds
+
+    @contextlib.contextmanager
     def time(self, name: str):
-        sw = self
-
-        class _T:
-            def __enter__(self):
-                self.t0 = time.perf_counter()
-
-            def __exit__(self, *exc):
-                sw.totals[name] = sw.totals.get(name, 0.0) + time.perf_counter() - self.t0
-
-        return _T()
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.add(name, time.perf_counter() - t0)
 
 
 class SlamSystem:
@@ -268,19 +270,18 @@ class SlamSystem:
                 res = r2
         return T_wc, res, ok
 
-    def _needs_keyframe(self, fr: SlamFrame, T_wc: np.ndarray, frame_class: str) -> bool:
+    def _needs_keyframe(self, fr: SlamFrame, T_kf_cur: np.ndarray, overlap: float) -> bool:
+        """Motion (translation, rotation) from the last keyframe, frame gap, or overlap below the threshold."""
         c = self.cfg
-        kf = self.keyframes[-1]
-        T_rel = invert_T(kf.T_wc) @ T_wc
-        if np.linalg.norm(T_rel[:3, 3]) > c.keyframe_translation_m:
+        if np.linalg.norm(T_kf_cur[:3, 3]) > c.keyframe_translation_m:
             return True
-        if rotation_angle_deg(T_rel[:3, :3]) > c.keyframe_rotation_deg:
+        if rotation_angle_deg(T_kf_cur[:3, :3]) > c.keyframe_rotation_deg:
             return True
-        if fr.index - kf.frame_index >= c.keyframe_max_gap:
+        if fr.index - self.keyframes[-1].frame_index >= c.keyframe_max_gap:
             return True
-        return self._overlap(fr, T_rel) < c.keyframe_overlap
+        return overlap < c.keyframe_overlap
 
-    def _postpone_keyframe(self, fr: SlamFrame, T_wc: np.ndarray, frame_class: str) -> bool:
+    def _postpone_keyframe(self, fr: SlamFrame, overlap: float, frame_class: str) -> bool:
         """Sharpness-aware keyframes: with the detector on, a due keyframe waits (at most ``keyframe_patience``
         frames, and while the overlap with the last keyframe stays above ``keyframe_min_overlap``) for a frame
         the detector calls sharp, so the map is built from, and judged on, sharp views."""
@@ -290,12 +291,7 @@ class SlamSystem:
             return False
         if self._kf_due_since is None:
             self._kf_due_since = fr.index
-        waited = fr.index - self._kf_due_since
-        if waited >= c.keyframe_patience:
-            self._kf_due_since = None
-            return False
-        T_rel = invert_T(self.keyframes[-1].T_wc) @ T_wc
-        if self._overlap(fr, T_rel) < c.keyframe_min_overlap:
+        if fr.index - self._kf_due_since >= c.keyframe_patience or overlap < c.keyframe_min_overlap:
             self._kf_due_since = None
             return False
         return True
@@ -476,10 +472,12 @@ class SlamSystem:
             T_wc, res, track_ok = self._track(fr, image, T_pred)
             tracked = True
         stage["track"] = time.perf_counter() - ts
-        self.sw.totals["track"] = self.sw.totals.get("track", 0.0) + stage["track"]
-        self.sw.totals["route"] = self.sw.totals.get("route", 0.0) + stage["route"]
-        is_kf = self._needs_keyframe(fr, T_wc, dec.frame_class)
-        if is_kf and self._postpone_keyframe(fr, T_wc, dec.frame_class):
+        self.sw.add("track", stage["track"])
+        self.sw.add("route", stage["route"])
+        T_kf_cur = invert_T(self.keyframes[-1].T_wc) @ T_wc
+        overlap = self._overlap(fr, T_kf_cur)
+        is_kf = self._needs_keyframe(fr, T_kf_cur, overlap)
+        if is_kf and self._postpone_keyframe(fr, overlap, dec.frame_class):
             is_kf = False
         ts = time.perf_counter()
         if is_kf:
@@ -488,8 +486,7 @@ class SlamSystem:
                                     invert_T(ex.T_c_end_c_mid), None if res is None else res.information)
             ref, T_rel = kf.kf_id, np.eye(4)
         else:
-            ref = self.keyframes[-1].kf_id
-            T_rel = invert_T(self.keyframes[-1].T_wc) @ T_wc
+            ref, T_rel = self.keyframes[-1].kf_id, T_kf_cur
         stage["keyframe"] = time.perf_counter() - ts
         total = time.perf_counter() - t0
         stage["total"] = total
