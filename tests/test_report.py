@@ -35,6 +35,7 @@ def test_suite_leaderboard_and_baseline(tmp_path, tum_groundtruth_dir, capsys):
     md = (site / "leaderboard.md").read_text()
     assert "tum/fr1_xyz-rgbdslam" in md and "synth/demo" in md
     assert "reported by the authors, not measured here" in md and "0.336" in md  # paper figures, labelled
+    assert "ATE RMSE (mm)" in md and "| 13.470 |" in md  # rgbdslam on fr1_xyz: 0.013470 m, in millimetres
     page = (site / "index.html").read_text()
     assert "data:image/png;base64," in page and not re.search(r"(src|href)=['\"]https?://", page)
     b = json.loads(base.read_text())

@@ -210,8 +210,8 @@ def test_composite_spans_equal_all_pairs_compositing(seed):
     order = torch.argsort(z, stable=True)
     reach = torch.full_like(opac, 1e6)  # no reach culling: the spans alone decide what is evaluated
     k = native.load_raster()
-    rgb, depth, tfin, ncon, offsets, ids, thr, span, full = k.raster_forward(uv, conic, opac, col, z, order, reach,
-                                                                             W, H)
+    rgb, depth, tfin, ncon, offsets, ids, thr, span, full, rows = k.raster_forward(uv, conic, opac, col, z, order,
+                                                                                   reach, W, H)
     ys, xs = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
     pix = torch.stack([xs.flatten(), ys.flatten()], -1).to(F32)
     leaves = [v.clone().requires_grad_() for v in (uv, conic, opac, col, z)]
@@ -223,7 +223,8 @@ def test_composite_spans_equal_all_pairs_compositing(seed):
     g = torch.Generator().manual_seed(seed)
     wr, wd, wt = torch.rand(H * W, 3, generator=g), torch.rand(H * W, generator=g), torch.rand(H * W, generator=g)
     ((r_rgb * wr).sum() + (r_depth * wd).sum() + (r_t * wt).sum()).backward()
-    grads = k.raster_backward(uv, conic, opac, col, z, offsets, ids, tfin, ncon, thr, span, full, wr, wd, wt, W, H)
+    grads = k.raster_backward(uv, conic, opac, col, z, offsets, ids, tfin, ncon, thr, span, full, rows, wr, wd, wt,
+                              W, H)
     for name, a, b in zip(("means2d", "conic", "opac", "colors", "depths"), [v.grad for v in leaves], grads):
         assert (a - b).abs().max().item() <= 1e-4 * a.abs().max().item(), name
 
@@ -236,11 +237,11 @@ def test_composite_is_the_same_on_one_and_two_threads():
     k = native.load_raster()
     a = k.raster_forward(uv, conic, opac, col, z, order, reach, W, H, nthreads=1)
     b = k.raster_forward(uv, conic, opac, col, z, order, reach, W, H, nthreads=2)
-    for x, y in zip(a[:4], b[:4]):
+    for x, y in zip(a[:6], b[:6]):  # images, counts, and the tile lists (binned in parallel, in depth order)
         assert torch.equal(x, y)
     g = [torch.ones(H * W, 3), torch.ones(H * W), torch.ones(H * W)]
-    ga = k.raster_backward(uv, conic, opac, col, z, *a[4:6], a[2], a[3], *a[6:9], *g, W, H, nthreads=1)
-    gb = k.raster_backward(uv, conic, opac, col, z, *a[4:6], a[2], a[3], *a[6:9], *g, W, H, nthreads=2)
+    ga = k.raster_backward(uv, conic, opac, col, z, *a[4:6], a[2], a[3], *a[6:10], *g, W, H, nthreads=1)
+    gb = k.raster_backward(uv, conic, opac, col, z, *a[4:6], a[2], a[3], *a[6:10], *g, W, H, nthreads=2)
     for x, y in zip(ga, gb):
         assert (x - y).abs().max().item() <= 1e-6 * x.abs().max().item()
 

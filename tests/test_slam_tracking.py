@@ -142,7 +142,9 @@ def test_photometric_only_without_current_depth(demo_pair):
 def test_student_t_kernel_and_no_affine(demo_pair):
     rgb0, d0, rgb1, d1, K = demo_pair
     a, b = prepare_frame(rgb0, d0, K, 3), prepare_frame(rgb1, d1, K, 3)
-    for cfg in (TrackingConfig(kernel="student_t"), TrackingConfig(affine_brightness=False)):
+    # Student-t's redescending weights converge more slowly on the coarsest level: 30 iterations there (the
+    # default 20 stop it 2 mm short on this 2.9 cm motion; it has converged by 30)
+    for cfg in (TrackingConfig(kernel="student_t", iterations=(10, 15, 30)), TrackingConfig(affine_brightness=False)):
         et, er = _err(track(a, b, cfg=cfg).T_ref_cur, KNOWN)
         assert et < 1e-3 and er < 0.05, (cfg, et, er)
 
@@ -338,13 +340,14 @@ def test_float64_matches_float32(demo_pair):
 
 
 def test_analytic_jacobians_match_finite_differences():
-    """On a linear intensity ramp and a slanted plane the central-difference gradients are exact, so the analytic
-    Jacobians must equal finite differences of the residuals."""
+    """On a linear intensity ramp and a slanted plane (inverse depth affine in the pixel coordinates, as it is
+    on every plane) the central-difference gradients of the sampled channels are exact, so the analytic Jacobians
+    must equal finite differences of the residuals."""
     K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
     h, w = 120, 160
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
     img = 0.2 + 0.002 * u + 0.001 * v
-    depth = 2.0 + 0.004 * u - 0.002 * v  # depth linear in pixels: exact central differences
+    depth = 1.0 / (0.5 + 0.001 * u - 0.0005 * v)  # a plane: inverse depth linear in pixels
     f = prepare_frame(img, depth, K, 1, dtype=torch.float64, encoding="linear")
     cfg = TrackingConfig(levels=1, max_pixels=10000, edge_margin_px=0)
     sel = tr._select_pixels(f, 0, cfg)
@@ -353,10 +356,8 @@ def test_analytic_jacobians_match_finite_differences():
     e = tr._evaluate(sel, f, 0, M, ab, cfg, True)
     s = e.samples
     J_I = tr._pose_jac(tr._proj_grad(s[1], s[2], e.P, f.K[0]), e.P)
-    g = tr._proj_grad(s[4], s[5], e.P, f.K[0])
-    g[:, 2] -= 1.0
-    J_D = tr._pose_jac(g, e.P)
     m = e.m_I & e.m_D
+    J_D = tr._pose_jac(tr._depth_residual_grad(e, m, f.K[0]), e.P[m])
     assert int(m.sum()) > 1000
     from blurbench.geometry import se3_exp
 
@@ -369,7 +370,7 @@ def test_analytic_jacobians_match_finite_differences():
         num_D = (ep.r_D - en.r_D) / 2e-6
         # bilinear sampling of a linear function is exact away from the (measure-zero) cell boundaries
         assert float(torch.median((num_I - J_I[:, k])[m].abs())) < 1e-6
-        assert float(torch.median((num_D - J_D[:, k])[m].abs())) < 1e-6
+        assert float(torch.median((num_D[m] - J_D[:, k]).abs())) < 1e-6
 
 
 def test_information_matrix(demo_pair):
@@ -472,3 +473,27 @@ def test_chain_falls_back_to_constant_velocity(demo_sequence_10):
 
     u = 1.0 + (ts[5] - ts[4]) / (ts[4] - ts[3])
     assert np.allclose(T[5], extrapolate_pose(T[3], T[4], u), atol=1e-9)
+
+
+def test_depth_residual_is_exact_on_a_slanted_plane_at_the_true_motion():
+    """The current depth is sampled as inverse depth, which is affine in the pixel coordinates on a plane, so at
+    the true motion the depth residual of a strongly slanted plane vanishes (sampling depth itself leaves a
+    curvature error of up to 0.017 mm here, a bias that does not average out)."""
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    h, w = 120, 160
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    n = np.array([0.6, -0.3, 1.0])
+    n /= np.linalg.norm(n)
+    d = 1.5  # plane n·X = d in the reference camera
+    M = _motion([0.03, -0.01, 0.02], [0.2, 1.0, -0.4], 3.0)  # T_cur_ref
+    n_c = M[:3, :3] @ n
+    d_c = d + n_c @ M[:3, 3]
+    depth_ref, depth_cur = d / (rays @ n), d_c / (rays @ n_c)
+    img = 0.3 + 0.001 * u + 0.002 * v
+    ref_f = prepare_frame(img, depth_ref, K, 1, dtype=torch.float64, encoding="linear")
+    cur_f = prepare_frame(img, depth_cur, K, 1, dtype=torch.float64, encoding="linear")
+    cfg = TrackingConfig(levels=1, max_pixels=20000)
+    e = tr._evaluate(tr._select_pixels(ref_f, 0, cfg), cur_f, 0, M, np.array([1.0, 0.0]), cfg, True)
+    assert int(e.m_D.sum()) > 5000
+    assert float(e.r_D[e.m_D].abs().max()) < 1e-9

@@ -104,13 +104,14 @@ def leaderboard_markdown(entries: list[Entry], title: str = "blurbench leaderboa
              "measured here are ours; the paper's are in the last table, labelled as such.", ""]
     if traj:
         lines += ["## Trajectories", "",
-                  "| entry | alignment | poses | ATE RMSE (m) | ATE mean (m) | ATE max (m) | RPE trans RMSE (m) | "
+                  "| entry | alignment | poses | ATE RMSE (mm) | ATE mean (mm) | ATE max (mm) | RPE trans RMSE (mm) | "
                   "RPE rot RMSE (°) |",
                   "|---|---|---:|---:|---:|---:|---:|---:|"]
         for e in sorted(traj, key=lambda e: (e.metrics["ate_rmse_m"], e.name)):
             m = e.metrics
-            lines.append(f"| {e.name} | {m.get('alignment')} | {m.get('num_associated')} | {_fmt(m['ate_rmse_m'])} | "
-                         f"{_fmt(m.get('ate_mean_m'))} | {_fmt(m.get('ate_max_m'))} | {_fmt(m.get('rpe_trans_rmse_m'))} | "
+            mm = [_fmt(None if m.get(k) is None else 1000.0 * m[k], 3)
+                  for k in ("ate_rmse_m", "ate_mean_m", "ate_max_m", "rpe_trans_rmse_m")]
+            lines.append(f"| {e.name} | {m.get('alignment')} | {m.get('num_associated')} | {' | '.join(mm)} | "
                          f"{_fmt(m.get('rpe_rot_rmse_deg'), 3)} |")
         lines.append("")
     if imgs:

@@ -62,14 +62,17 @@
 //      ∂rgb/∂c_i = α_i T_i,   ∂depth/∂z_i = α_i T_i,
 //      ∂L/∂α_i = gC·(c_i T_i - S_i/(1-α_i)) + gD (z_i T_i - SD_i/(1-α_i)) - gT T_final/(1-α_i).
 //    The forward stores T_final and n_contrib (one past the last contributor's position in the tile list) per
-//    pixel; the backward walks each tile's list from the back, per pixel from n_contrib-1 down to 0, recomputes
+//    pixel, and the row spans of every list entry it visited (two bytes per tile row; the backward visits only
+//    entries before the tile's largest n_contrib, all of which the forward visited); the backward walks each tile's list from the back, per pixel from n_contrib-1 down to 0, recomputes
 //    α_i, recovers T_i = T_{i+1}/(1-α_i) (T_n = T_final) and accumulates S, SD on the way (float32, eight
 //    pixels at a time; per Gaussian the tile's sum goes into a double accumulator). Where
 //    raw_i <= 0.99 (the clamp passes the gradient, as torch's clamp does at equality) ∂L/∂raw = ∂L/∂α and
 //      ∂L/∂σ_i = ∂L/∂raw G_i,   ∂L/∂power = ∂L/∂raw raw_i,
 //      ∂power/∂A = -½ dx²,  ∂power/∂B = -dx dy,  ∂power/∂C = -½ dy²,
 //      ∂power/∂u = A dx + B dy,  ∂power/∂v = B dx + C dy   (d = x - u).
-// OpenMP: the projection over Gaussians; compositing over tiles (each tile owns its pixels); the compositing
+// OpenMP: the projection over Gaussians; binning over contiguous slices of the depth order (per-thread lists,
+// concatenated per tile in slice order, so the lists stay depth sorted); compositing over tiles (each tile
+// owns its pixels); the compositing
 // backward sums each Gaussian's gradient over a tile's pixels, then into one double accumulator array per
 // thread, summed per Gaussian at the end (no atomics, no races). `nthreads` (0: OpenMP's default) lets the
 // caller pass torch.get_num_threads().
@@ -372,10 +375,17 @@ struct FwdState {
   int32_t last[TS];
 };
 
-// Front-to-back compositing of one tile (n depth-sorted Gaussians), Gaussian-outer, pixel-inner.
+// Row spans of a tile's list entries, kept from the forward for the backward: entry k's record starts at
+// rows[k * SPAN_REC] with the first and last tile row it reaches (NO_SPAN: none), then, for tile row ii, the
+// first and last tile column of its span at [2 + 2 ii], [3 + 2 ii] (NO_SPAN: none).
+constexpr int SPAN_REC = 2 + 2 * TILE;
+constexpr uint8_t NO_SPAN = 255;
+
+// Front-to-back compositing of one tile (n depth-sorted Gaussians), Gaussian-outer, pixel-inner; records the
+// row spans of every Gaussian it visits in rows (the backward visits no other).
 __attribute__((target_clones("avx2", "default"))) void forward_tile(const Rec* buf, int64_t n, int64_t ti0,
                                                                        int64_t ti1, int64_t tj0, int64_t tj1,
-                                                                       FwdState& S) {
+                                                                       FwdState& S, uint8_t* rows) {
   const int64_t nrows = ti1 - ti0 + 1, tw = tj1 - tj0 + 1;
   for (int64_t q = 0; q < TS; ++q) {
     S.T[q] = 1.0f;
@@ -385,12 +395,20 @@ __attribute__((target_clones("avx2", "default"))) void forward_tile(const Rec* b
   int64_t alive = nrows * tw;
   for (int64_t k = 0; k < n && alive > 0; ++k) {
     const Rec& r = buf[k];
+    uint8_t* span = rows + k * SPAN_REC;
+    std::fill(span, span + SPAN_REC, NO_SPAN);
     int64_t i0, i1;
     if (!row_range(r, ti0, ti1, i0, i1)) continue;
+    span[0] = static_cast<uint8_t>(i0 - ti0);
+    span[1] = static_cast<uint8_t>(i1 - ti0);
+    span += 2;
     const v8i kk = v8i{} + static_cast<int32_t>(k + 1);
+    v8i died_all{};  // lanes whose transmittance fell below T_MIN at this Gaussian (-1 each)
     for (int64_t i = i0; i <= i1; ++i) {
       int64_t j0, j1;
       if (!col_range(r, i, tj0, tj1, j0, j1)) continue;
+      span[2 * (i - ti0)] = static_cast<uint8_t>(j0 - tj0);
+      span[2 * (i - ti0) + 1] = static_cast<uint8_t>(j1 - tj0);
       const float dy = float(i) - r.v;
       const float cdy = r.C * dy * dy;  // (A dx dx + C dy dy): C*dy*dy is one left-to-right product
       const int64_t base = (i - ti0) * RS - tj0;
@@ -414,10 +432,10 @@ __attribute__((target_clones("avx2", "default"))) void forward_tile(const Rec* b
         const v8f Tn = T * (1.0f - a);
         vstore(S.T + l, m ? Tn : T);
         vstorei(S.last + l, m ? kk : vloadi(S.last + l));
-        const v8i died = m & ~(Tn >= T_MIN);
-        for (int q = 0; q < VW; ++q) alive += died[q];  // died lanes are -1
+        died_all += m & ~(Tn >= T_MIN);
       }
     }
+    for (int q = 0; q < VW; ++q) alive += died_all[q];  // died lanes are -1
   }
 }
 
@@ -438,18 +456,25 @@ BB_INLINE double hsum(v8f v) {
 // accumulator acc (record NG per Gaussian).
 __attribute__((target_clones("avx2", "default"))) void backward_tile(const Rec* buf, int32_t maxlast, int64_t ti0,
                                                                         int64_t ti1, int64_t tj0, int64_t tj1,
-                                                                        BwdState& S, double* acc) {
+                                                                        const uint8_t* rows, BwdState& S,
+                                                                        double* acc) {
   const v8f zero{};
   for (int64_t k = maxlast - 1; k >= 0; --k) {
     const Rec& r = buf[k];
-    int64_t i0, i1;
-    if (!row_range(r, ti0, ti1, i0, i1)) continue;
+    // the accumulator rows are scattered over the Gaussians: fetch the next one's while this one is summed
+    if (k > 0) {
+      __builtin_prefetch(acc + static_cast<size_t>(buf[k - 1].gid) * NG, 1);
+      __builtin_prefetch(acc + static_cast<size_t>(buf[k - 1].gid) * NG + NG - 1, 1);
+    }
+    const uint8_t* rec = rows + k * SPAN_REC;
+    if (rec[0] == NO_SPAN) continue;
+    const uint8_t* span = rec + 2;
     v8f G0{}, G1{}, G2{}, G3{}, G4{}, G5{}, G6{}, G7{}, G8{}, G9{};
     bool touched = false;
     const v8i kk = v8i{} + static_cast<int32_t>(k);
-    for (int64_t i = i0; i <= i1; ++i) {
-      int64_t j0, j1;
-      if (!col_range(r, i, tj0, tj1, j0, j1)) continue;
+    for (int64_t i = ti0 + rec[0]; i <= ti0 + rec[1]; ++i) {
+      if (span[2 * (i - ti0)] == NO_SPAN) continue;
+      const int64_t j0 = tj0 + span[2 * (i - ti0)], j1 = tj0 + span[2 * (i - ti0) + 1];
       const float dy = float(i) - r.v;
       const float cdy = r.C * dy * dy;
       const int64_t base = (i - ti0) * RS - tj0;
@@ -758,46 +783,63 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
   }
 
   TORCH_CHECK(bad_opacity == 0, "opac must hold opacities σ(o) in [0, 1]; ", bad_opacity, " exceed 1");
-  // binning, in compositing order (so every tile list stays depth sorted)
-  std::vector<std::vector<int32_t>> lists(static_cast<size_t>(ntiles));
-  for (int64_t k = 0; k < M; ++k) {
-    const int64_t g = ord[k];
-    const float r = rc[g];
-    if (!(r >= 0.0f) || ntiles == 0) continue;
-    const float gu = m2[2 * g], gv = m2[2 * g + 1];
-    // candidate tiles (a superset), in double so huge or far-off values cannot overflow an int
-    double exr = r, eyr = r;
-    if (!full[g]) {
-      exr = std::min(exr, sp[5 * g + 3]);
-      eyr = std::min(eyr, sp[5 * g + 4]);
-    }
-    const double xlo = std::max(0.0, std::floor((double(gu) - exr) / TILE) - 1);
-    const double xhi = std::min(double(ntx - 1), std::floor((double(gu) + exr) / TILE) + 1);
-    const double ylo = std::max(0.0, std::floor((double(gv) - eyr) / TILE) - 1);
-    const double yhi = std::min(double(nty - 1), std::floor((double(gv) + eyr) / TILE) + 1);
-    if (!(xlo <= xhi && ylo <= yhi)) continue;
-    const float r2 = r * r;
-    for (int64_t ty = int64_t(ylo); ty <= int64_t(yhi); ++ty) {
-      const float y0 = float(ty * TILE), y1m = float(std::min((ty + 1) * TILE, H) - 1);
-      if (!full[g] && (double(gv) + sp[5 * g + 4] < y0 || double(gv) - sp[5 * g + 4] > y1m)) continue;
-      const float ddy = std::max(y0 - gv, 0.0f) + std::max(gv - y1m, 0.0f);
-      for (int64_t tx = int64_t(xlo); tx <= int64_t(xhi); ++tx) {
-        const float x0 = float(tx * TILE), x1m = float(std::min((tx + 1) * TILE, W) - 1);
-        if (!full[g] && (double(gu) + sp[5 * g + 3] < x0 || double(gu) - sp[5 * g + 3] > x1m)) continue;
-        const float ddx = std::max(x0 - gu, 0.0f) + std::max(gu - x1m, 0.0f);
-        if (ddx * ddx + ddy * ddy <= r2) lists[ty * ntx + tx].push_back(static_cast<int32_t>(g));
+  // binning, in compositing order (so every tile list stays depth sorted): each thread bins a contiguous
+  // slice of the order into its own lists, which are then concatenated per tile in slice order
+  std::vector<std::vector<std::vector<int32_t>>> lists(static_cast<size_t>(nth),
+                                                       std::vector<std::vector<int32_t>>(static_cast<size_t>(ntiles)));
+#pragma omp parallel num_threads(nth)
+  {
+    const int tid = omp_get_thread_num(), nt = omp_get_num_threads();
+    std::vector<std::vector<int32_t>>& mine = lists[static_cast<size_t>(tid)];
+    const int64_t k0 = M * tid / nt, k1 = M * (tid + 1) / nt;
+    for (int64_t k = k0; k < k1; ++k) {
+      const int64_t g = ord[k];
+      const float r = rc[g];
+      if (!(r >= 0.0f) || ntiles == 0) continue;
+      const float gu = m2[2 * g], gv = m2[2 * g + 1];
+      // candidate tiles (a superset), in double so huge or far-off values cannot overflow an int
+      double exr = r, eyr = r;
+      if (!full[g]) {
+        exr = std::min(exr, sp[5 * g + 3]);
+        eyr = std::min(eyr, sp[5 * g + 4]);
+      }
+      const double xlo = std::max(0.0, std::floor((double(gu) - exr) / TILE) - 1);
+      const double xhi = std::min(double(ntx - 1), std::floor((double(gu) + exr) / TILE) + 1);
+      const double ylo = std::max(0.0, std::floor((double(gv) - eyr) / TILE) - 1);
+      const double yhi = std::min(double(nty - 1), std::floor((double(gv) + eyr) / TILE) + 1);
+      if (!(xlo <= xhi && ylo <= yhi)) continue;
+      const float r2 = r * r;
+      for (int64_t ty = int64_t(ylo); ty <= int64_t(yhi); ++ty) {
+        const float y0 = float(ty * TILE), y1m = float(std::min((ty + 1) * TILE, H) - 1);
+        if (!full[g] && (double(gv) + sp[5 * g + 4] < y0 || double(gv) - sp[5 * g + 4] > y1m)) continue;
+        const float ddy = std::max(y0 - gv, 0.0f) + std::max(gv - y1m, 0.0f);
+        for (int64_t tx = int64_t(xlo); tx <= int64_t(xhi); ++tx) {
+          const float x0 = float(tx * TILE), x1m = float(std::min((tx + 1) * TILE, W) - 1);
+          if (!full[g] && (double(gu) + sp[5 * g + 3] < x0 || double(gu) - sp[5 * g + 3] > x1m)) continue;
+          const float ddx = std::max(x0 - gu, 0.0f) + std::max(gu - x1m, 0.0f);
+          if (ddx * ddx + ddy * ddy <= r2) mine[ty * ntx + tx].push_back(static_cast<int32_t>(g));
+        }
       }
     }
   }
   auto offsets = torch::empty({ntiles + 1}, torch::kInt64);
   int64_t* off = offsets.data_ptr<int64_t>();
   off[0] = 0;
-  for (int64_t t = 0; t < ntiles; ++t) off[t + 1] = off[t] + static_cast<int64_t>(lists[t].size());
+  for (int64_t t = 0; t < ntiles; ++t) {
+    int64_t n = 0;
+    for (int q = 0; q < nth; ++q) n += static_cast<int64_t>(lists[q][t].size());
+    off[t + 1] = off[t] + n;
+  }
   auto ids = torch::empty({off[ntiles]}, torch::kInt32);
   int32_t* idp = ids.data_ptr<int32_t>();
+#pragma omp parallel for schedule(static) num_threads(nth)
   for (int64_t t = 0; t < ntiles; ++t) {
-    std::copy(lists[t].begin(), lists[t].end(), idp + off[t]);
-    std::vector<int32_t>().swap(lists[t]);
+    int32_t* dst = idp + off[t];
+    for (int q = 0; q < nth; ++q) {
+      std::vector<int32_t>& src = lists[q][t];
+      dst = std::copy(src.begin(), src.end(), dst);
+      std::vector<int32_t>().swap(src);
+    }
   }
 
   const int64_t P = W * H;
@@ -805,6 +847,8 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
   auto depth = torch::zeros({P}, torch::kFloat32);
   auto tfin = torch::ones({P}, torch::kFloat32);
   auto ncon = torch::zeros({P}, torch::kInt32);
+  auto rows_t = torch::empty({off[ntiles], SPAN_REC}, torch::kUInt8);
+  uint8_t* rowp = rows_t.data_ptr<uint8_t>();
   float* o_rgb = rgb.data_ptr<float>();
   float* o_d = depth.data_ptr<float>();
   float* o_t = tfin.data_ptr<float>();
@@ -823,7 +867,7 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
       const int64_t ty = t / ntx, tx = t % ntx;
       const int64_t ti0 = ty * TILE, tj0 = tx * TILE;
       const int64_t ti1 = std::min((ty + 1) * TILE, H) - 1, tj1 = std::min((tx + 1) * TILE, W) - 1;
-      forward_tile(buf.data(), n, ti0, ti1, tj0, tj1, S);
+      forward_tile(buf.data(), n, ti0, ti1, tj0, tj1, S, rowp + off[t] * SPAN_REC);
       for (int64_t i = ti0; i <= ti1; ++i) {
         for (int64_t j = tj0; j <= tj1; ++j) {
           const int64_t l = (i - ti0) * RS + (j - tj0), p = i * W + j;
@@ -837,14 +881,14 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
       }
     }
   }
-  return {rgb, depth, tfin, ncon, offsets, ids, thr_t, span_t, full_t};
+  return {rgb, depth, tfin, ncon, offsets, ids, thr_t, span_t, full_t, rows_t};
 }
 
 std::vector<torch::Tensor> raster_backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor opac,
                                            torch::Tensor colors, torch::Tensor depths, torch::Tensor offsets,
                                            torch::Tensor ids, torch::Tensor tfin, torch::Tensor ncon,
                                            torch::Tensor thr_t, torch::Tensor span_t, torch::Tensor full_t,
-                                           torch::Tensor g_rgb, torch::Tensor g_depth, torch::Tensor g_t,
+                                           torch::Tensor rows_t, torch::Tensor g_rgb, torch::Tensor g_depth, torch::Tensor g_t,
                                            int64_t W, int64_t H, int64_t nthreads) {
   const int64_t N = means2d.size(0);
   const int64_t P = W * H;
@@ -879,6 +923,10 @@ std::vector<torch::Tensor> raster_backward(torch::Tensor means2d, torch::Tensor 
   const float* thr = thr_t.data_ptr<float>();
   const double* sp = span_t.data_ptr<double>();
   const int32_t* full = full_t.data_ptr<int32_t>();
+  TORCH_CHECK(rows_t.scalar_type() == torch::kUInt8 && rows_t.is_contiguous() &&
+                  rows_t.numel() == ids.numel() * SPAN_REC,
+              "row spans must be the forward's");
+  const uint8_t* rowp = rows_t.data_ptr<uint8_t>();
   const float* gc = g_rgb.data_ptr<float>();
   const float* gd = g_depth.data_ptr<float>();
   const float* gt = g_t.data_ptr<float>();
@@ -918,7 +966,7 @@ std::vector<torch::Tensor> raster_backward(torch::Tensor means2d, torch::Tensor 
       }
       if (maxlast == 0) continue;
       gather(idp + off[t], maxlast, m2, cn, op, col, zz, thr, sp, full, buf);
-      backward_tile(buf.data(), maxlast, ti0, ti1, tj0, tj1, S, mine);
+      backward_tile(buf.data(), maxlast, ti0, ti1, tj0, tj1, rowp + off[t] * SPAN_REC, S, mine);
     }
   }
 
@@ -967,6 +1015,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("raster_backward", &raster_backward, "Gaussian compositing, backward (see raster.cpp)",
         py::arg("means2d"), py::arg("conics"), py::arg("opac"), py::arg("colors"), py::arg("depths"),
         py::arg("offsets"), py::arg("ids"), py::arg("T_final"), py::arg("n_contrib"), py::arg("thr"),
-        py::arg("span"), py::arg("full"), py::arg("grad_rgb"), py::arg("grad_depth"), py::arg("grad_T_final"),
-        py::arg("width"), py::arg("height"), py::arg("nthreads") = 0);
+        py::arg("span"), py::arg("full"), py::arg("rows"), py::arg("grad_rgb"), py::arg("grad_depth"),
+        py::arg("grad_T_final"), py::arg("width"), py::arg("height"), py::arg("nthreads") = 0);
 }

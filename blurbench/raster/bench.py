@@ -34,9 +34,15 @@ def bench_scene(n: int, width: int, height: int, seed: int = 0):
     return (means, quats, ls, op, col), torch.eye(4), K
 
 
+def _device_of(backend: str) -> torch.device:
+    """Where a benchmark row runs: CUDA for ``gsplat`` and ``reference:cuda``, else the CPU."""
+    return torch.device("cuda") if backend in ("gsplat", "reference:cuda") else torch.device("cpu")
+
+
 def _backend_fn(backend: str):
     """The render function for a back-end name; ``"native:torch"`` is the native back-end with the older
-    PyTorch per-Gaussian stage (``rasterize_native(..., projection="torch")``), for comparison."""
+    PyTorch per-Gaussian stage (``rasterize_native(..., projection="torch")``), for comparison;
+    ``"reference:cuda"`` is the reference on the GPU."""
     import functools
 
     from .dispatch import BACKENDS, capabilities
@@ -46,17 +52,22 @@ def _backend_fn(backend: str):
         from .native import rasterize_native
 
         return functools.partial(rasterize_native, projection="torch")
+    if backend == "reference:cuda":
+        backend = "reference"
     if backend not in BACKENDS:
         raise ValueError(f"unknown or unavailable back-end {backend!r}; available: "
-                         f"{', '.join(sorted(BACKENDS) + ['native:torch'])}")
+                         f"{', '.join(sorted(BACKENDS) + ['native:torch', 'reference:cuda'])}")
     return BACKENDS[backend]
 
 
 def _time_config(backend: str, width: int, height: int, n: int, repeats: int) -> dict[str, Any]:
     fn = _backend_fn(backend)
+    dev = _device_of(backend)
     params, T, K = bench_scene(n, width, height)
-    leaves = [p.clone().requires_grad_() for p in params]
-    pd = torch.zeros(6, requires_grad=True)
+    T, K = T.to(dev), K.to(dev)
+    leaves = [p.to(dev).requires_grad_() for p in params]
+    pd = torch.zeros(6, device=dev, requires_grad=True)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
 
     def step():
         for v in leaves + [pd]:
@@ -64,6 +75,7 @@ def _time_config(backend: str, width: int, height: int, n: int, repeats: int) ->
         out = fn(*leaves, T, K, width, height, pose_delta=pd)
         loss = (out.rgb ** 2).mean() + 0.1 * out.depth.mean() + out.alpha.mean()
         loss.backward()
+        sync()
 
     step()  # warm-up (allocator, first build/import)
     times = []
@@ -71,9 +83,12 @@ def _time_config(backend: str, width: int, height: int, n: int, repeats: int) ->
         t0 = time.perf_counter()
         step()
         times.append((time.perf_counter() - t0) * 1e3)
-    return dict(backend=backend, width=width, height=height, n=n, fwd_bwd_ms=min(times),
-                fwd_bwd_ms_median=statistics.median(times), repeats=len(times), threads=torch.get_num_threads(),
-                peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+    row = dict(backend=backend, device=str(dev), width=width, height=height, n=n, fwd_bwd_ms=min(times),
+               fwd_bwd_ms_median=statistics.median(times), repeats=len(times), threads=torch.get_num_threads(),
+               peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+    if dev.type == "cuda":
+        row["peak_gpu_mb"] = torch.cuda.max_memory_allocated(dev) / 2 ** 20
+    return row
 
 
 def _child(args, q):
@@ -88,8 +103,9 @@ def bench_raster(sizes=((160, 120), (320, 240)), ns=(5000, 20000, 50000), backen
     """Rows ``{backend, width, height, n, fwd_bwd_ms (best of repeats), fwd_bwd_ms_median, repeats, threads,
     peak_rss_mb}`` for every back-end × size × ``n`` (float32, CPU, one camera, with a pose gradient).
 
-    ``backends`` defaults to the available CPU ones (``reference`` and, when it builds, ``native``);
-    ``"native:torch"`` times the native back-end with the older PyTorch per-Gaussian stage.
+    ``backends`` defaults to every available one: ``native`` (when it builds) and ``reference`` on the CPU and,
+    with CUDA, ``gsplat`` (when installed) and ``reference:cuda`` (the reference on the GPU; rows on CUDA add
+    ``peak_gpu_mb``); ``"native:torch"`` times the native back-end with the older PyTorch per-Gaussian stage.
     ``isolate=False`` runs in this process (then ``peak_rss_mb`` is the process's running peak).
     """
     from .dispatch import capabilities
@@ -97,6 +113,8 @@ def bench_raster(sizes=((160, 120), (320, 240)), ns=(5000, 20000, 50000), backen
     if backends is None:
         caps = capabilities()
         backends = [b for b in ("native", "reference") if caps[b][0]]
+        if torch.cuda.is_available():
+            backends += (["gsplat"] if caps["gsplat"][0] else []) + ["reference:cuda"]
     rows = []
     ctx = mp.get_context("spawn")
     for width, height in sizes:

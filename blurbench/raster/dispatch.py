@@ -3,9 +3,10 @@
 Back-ends: ``"reference"`` (pure PyTorch, always available, the ground truth), ``"native"`` (the C++/OpenMP
 projection and compositing of :mod:`blurbench.raster.native`, forward and backward, CPU float32; registered
 once ``blurbench.native.load_raster()`` has built it; other dtypes/devices given to it are served by the
-reference) and ``"gsplat"`` (no adapter yet: it can
-only be reported, never selected). ``backend="auto"`` picks gsplat for CUDA inputs when it is available, the
-native kernel for CPU float32 inputs when it builds, else the reference.
+reference) and ``"gsplat"`` (CUDA float32 through gsplat's ``rasterization``,
+:mod:`blurbench.raster.gsplat_backend`; registered when gsplat imports and CUDA is present). ``backend="auto"``
+picks gsplat for CUDA inputs when it is available, the native kernel for CPU float32 inputs when it builds,
+else the reference (which runs on any device, CUDA included).
 """
 
 from __future__ import annotations
@@ -30,10 +31,12 @@ def _gsplat_status() -> tuple[bool, str]:
     except Exception as e:  # ImportError, or a broken CUDA build failing at import
         return False, f"gsplat is not importable ({type(e).__name__}: {e})"
     if not torch.cuda.is_available():
+        BACKENDS.pop("gsplat", None)
         return False, "gsplat needs CUDA and torch.cuda.is_available() is False"
-    if "gsplat" not in BACKENDS:
-        return False, "gsplat and CUDA are present but blurbench has no gsplat adapter yet"
-    return True, "gsplat on CUDA"
+    from .gsplat_backend import rasterize_gsplat
+
+    BACKENDS["gsplat"] = rasterize_gsplat
+    return True, "gsplat on CUDA (CUDA float32; other dtypes/devices use the reference)"
 
 
 def _native_status() -> tuple[bool, str]:
@@ -91,7 +94,9 @@ def rasterize(means: torch.Tensor, quats: torch.Tensor, log_scales: torch.Tensor
 
     Shapes (``N`` Gaussians, ``C`` cameras): ``means [N, 3]`` (world, m), ``quats [N, 4]`` **(w, x, y, z)**
     (normalised internally; note: poses elsewhere in blurbench use TUM ``(qx, qy, qz, qw)``), ``log_scales [N, 3]``,
-    ``opacity_logits [N]``, ``colors [N, 3]``, ``T_cw [4, 4]`` or ``[C, 4, 4]`` (world-to-camera, OpenCV axes),
+    ``opacity_logits [N]``, ``colors [N, 3]`` (used as given) or ``[N, K, 3]`` spherical-harmonic coefficients
+    of degree 0-3 (``K`` = 1, 4, 9, 16; view-dependent colour, :mod:`blurbench.raster.sh`), ``T_cw [4, 4]`` or
+    ``[C, 4, 4]`` (world-to-camera, OpenCV axes),
     ``K [3, 3]`` or ``[C, 3, 3]``, ``background [3]`` (default zeros), ``pose_delta [6]`` or ``[C, 6]`` =
     ``(ρ, ω)`` applied as ``T_cw' = exp(pose_delta^) · T_cw`` (pass a zero tensor with ``requires_grad`` to get
     the pose gradient). Returns :class:`RasterOutput`: ``rgb [H, W, 3]``, ``depth [H, W]`` (Σ T_i α_i z_i, not
@@ -99,5 +104,42 @@ def rasterize(means: torch.Tensor, quats: torch.Tensor, log_scales: torch.Tensor
     ``means2d [N, 2]`` (read ``out.means2d.grad`` after backward), ``depths [N]``; a leading ``C`` for batches.
     """
     name = resolve_backend(backend, means.device, means.dtype)
-    return BACKENDS[name](means, quats, log_scales, opacity_logits, colors, T_cw, K, width, height, near=near,
-                          far=far, background=background, pose_delta=pose_delta)
+    fn = BACKENDS[name]
+    colors = torch.as_tensor(colors, device=means.device)
+    if colors.ndim == 3:
+        return _rasterize_sh(fn, means, quats, log_scales, opacity_logits, colors, T_cw, K, width, height, near,
+                             far, background, pose_delta)
+    return fn(means, quats, log_scales, opacity_logits, colors, T_cw, K, width, height, near=near, far=far,
+              background=background, pose_delta=pose_delta)
+
+
+def _rasterize_sh(fn, means, quats, log_scales, opacity_logits, coeffs, T_cw, K, width, height, near, far,
+                  background, pose_delta) -> RasterOutput:
+    """Spherical-harmonic colours ``coeffs [N, K, 3]``: evaluated per camera from its (perturbed) centre
+    (:mod:`blurbench.raster.sh`), then rendered as plain colours; a batch is rendered camera by camera."""
+    from .reference import convert_inputs, se3_exp_torch, stack_outputs
+    from .sh import camera_centre, sh_to_rgb
+
+    c = convert_inputs(means, quats, log_scales, opacity_logits, coeffs[:, 0], T_cw, K, width, height, background,
+                       pose_delta)
+    coeffs = coeffs.to(means.dtype)
+    outs = []
+    for k in range(c["T_cw"].shape[0]):
+        pd = None if c["pose_delta"] is None else c["pose_delta"][k]
+        T_eff = c["T_cw"][k] if pd is None else se3_exp_torch(pd) @ c["T_cw"][k]
+        rgb = sh_to_rgb(coeffs, means, camera_centre(T_eff))
+        outs.append(fn(means, c["quats"], c["log_scales"], c["opacity_logits"], rgb, c["T_cw"][k], c["Ks"][k],
+                       width, height, near=near, far=far, background=c["background"], pose_delta=pd))
+    if c["single"]:
+        return outs[0]
+    means2d = torch.stack([o.means2d.detach() for o in outs])
+    for k, o in enumerate(outs):  # hand each camera's screen-space gradient to the stacked tensor
+        if o.means2d.requires_grad:
+            o.means2d.register_hook(lambda g, k=k: _set_row_grad(means2d, k, g))
+    return stack_outputs(outs, means2d)
+
+
+def _set_row_grad(t: torch.Tensor, k: int, g: torch.Tensor) -> None:
+    if t.grad is None:
+        t.grad = torch.zeros_like(t)
+    t.grad[k] = g.detach()

@@ -87,9 +87,9 @@ class _Composite(torch.autograd.Function):
     def forward(ctx, means2d, conics, opac, colors, depths, order, reach, width, height):
         k = _kernel()
         args = [t.detach().contiguous() for t in (means2d, conics, opac, colors, depths)]
-        rgb, depth, tfin, ncon, offsets, ids, thr, span, full = k.raster_forward(
+        rgb, depth, tfin, ncon, offsets, ids, thr, span, full, rows = k.raster_forward(
             *args, order.contiguous(), reach.contiguous(), width, height, _threads())
-        ctx.save_for_backward(*args, offsets, ids, tfin, ncon, thr, span, full)
+        ctx.save_for_backward(*args, offsets, ids, tfin, ncon, thr, span, full, rows)
         ctx.size = (width, height)
         return rgb, depth, tfin
 

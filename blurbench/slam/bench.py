@@ -5,8 +5,9 @@ Rows (JSON): ``{"sequence", "system", "frames", "ate_rmse_m", "ate_kf_rmse_m", "
 "peak_rss_mb", "classes", ...}`` for
 
 - the demo scene with synthesized mixed blur: ours (detector routing with the default relative threshold and with
-  the detector's fixed calibrated one),
-  ``--blur-handling off``, ``--blur-handling all``, and OpenCV's RGB-D odometry chained frame to frame;
+  the detector's fixed calibrated one; tracking deblurred frames on the deblurrer's output instead of the
+  observation; keyframe poses refined through the map), ``--blur-handling off``, ``--blur-handling all``, and
+  OpenCV's RGB-D odometry chained frame to frame;
 - ``7scenes_redkitchen`` (500 real frames, when ``shared_data`` has it): ours and OpenCV's odometry;
 
 followed by a ``"targets"`` row that checks the issue's targets on those figures.
@@ -101,6 +102,8 @@ def bench_slam(shared_data: str | Path | None = None, demo_frames: int = 90, kit
     rows = []
     demo_runs = [("ours", "detector/relative", {"threshold": "relative"}),
                  ("ours", "detector/fixed", {"threshold": "fixed"}),
+                 ("ours", "tracked on deblurred", {"track_on": "deblurred"}),
+                 ("ours", "keyframe poses refined through the map", {"mapping.optimize_poses": True}),
                  ("ours", "blur-handling off", {"blur_handling": "off"}),
                  ("ours", "blur-handling all", {"blur_handling": "all"}),
                  ("opencv", "cv2.Odometry RGB-D (frame to frame)", {})]

@@ -58,6 +58,14 @@ class SlamConfig:
                                       "off by default: measured, it raised the ATE (demo, 30 frames: 0.16 vs "
                                       "0.07 cm; redkitchen, 150 frames: 1.85 vs 1.46 cm), because the map's "
                                       "renders carry its own errors into every frame")
+    track_previous: bool = _f(True, "track each frame against the previous frame first and start the alignment "
+                                    "to the last keyframe from that pose (a short baseline keeps the first "
+                                    "guess in the basin of convergence)")
+    track_on: str = _f("observed", "image deblurred frames are tracked with, and tracked against as keyframes: "
+                                   "observed (the blurry frame itself; default: measured on the demo, ATE "
+                                   "0.0029 vs 0.0102 cm, because the classical deblurrer's ringing misleads the "
+                                   "photometric term more than the blur does; see `blurbench bench slam`) or "
+                                   "deblurred (the deblurrer's output, as in the paper; mapping uses it either way)")
     keyframe_translation_m: float = _f(0.06, "new keyframe after this much translation from the last one (m)")
     keyframe_rotation_deg: float = _f(6.0, "... or this much rotation (degrees)")
     keyframe_overlap: float = _f(0.7, "... or when less than this fraction of the frame's valid pixels re-project "
@@ -90,6 +98,8 @@ class SlamConfig:
             raise ConfigError(f"processing size {self.width}x{self.height} is too small (at least 32x24)")
         if self.deblurred_target not in ("deblurred", "blur_model"):
             raise ConfigError(f"deblurred_target must be deblurred or blur_model, got {self.deblurred_target!r}")
+        if self.track_on not in ("deblurred", "observed"):
+            raise ConfigError(f"track_on must be deblurred or observed, got {self.track_on!r}")
         if self.stride < 1:
             raise ConfigError("stride must be >= 1")
         if self.exposure_fraction is not None and not 0 <= self.exposure_fraction <= 1:

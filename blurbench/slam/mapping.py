@@ -66,7 +66,11 @@ class MappingConfig:
     lr_exposure: float = 1e-2
     lr_pose: float = 5e-4
     """Keyframe pose refinement (local bundle adjustment through the map): Adam step on the se(3) increment."""
-    optimize_poses: bool = True
+    optimize_poses: bool = False
+    """Refine keyframe poses through the map (``lr_pose``). Off by default, measured side by side at 320×240:
+    on the demo (90 frames, mixed blur, exact depth) it raised the ATE from 0.016 to 0.10 cm and lowered the
+    keyframe PSNR from 29.6 to 28.0 dB (a map still converging pulls the poses towards its own errors); on
+    7-Scenes redkitchen (500 real frames) it lowered the ATE only from 4.52 to 4.43 cm."""
     densify_every: int = 20
     """Densify/prune every this many iterations (0: never)."""
     densify_fraction: float = 0.01

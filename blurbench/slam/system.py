@@ -97,9 +97,9 @@ class SlamResult:
             kf = (m.get("keyframes") or {}).get("ate_rmse_m")
             parts = []
             if m.get("ate_rmse_m") is not None:
-                parts.append(f"ATE RMSE {100 * m['ate_rmse_m']:.2f} cm (all frames)")
+                parts.append(f"ATE RMSE {_cm(m['ate_rmse_m'])} (all frames)")
             if kf is not None:
-                parts.append(f"{100 * kf:.2f} cm (keyframes)")
+                parts.append(f"{_cm(kf)} (keyframes)")
             if m.get("psnr_db") is not None:
                 parts.append(f"keyframe PSNR {m['psnr_db']:.2f} dB, SSIM {m['ssim']:.4f}"
                              + (f", LPIPS {m['lpips']:.4f}" if m.get("lpips") is not None else ""))
@@ -108,6 +108,11 @@ class SlamResult:
         if self.interrupted:
             s += "\ninterrupted: a checkpoint was written; continue with --resume"
         return s
+
+
+def _cm(metres: float) -> str:
+    """A length for people: centimetres with three significant digits (0.00291 cm, 1.23 cm, 12.3 cm)."""
+    return f"{100 * metres:.3g} cm"
 
 
 def _photometric_rms(res) -> float:
@@ -193,6 +198,7 @@ class SlamSystem:
         self.next = 0
         self.wall_s = 0.0
         self._kf_due_since: int | None = None
+        self._prev_track: tuple[int, Any] | None = None  # (record index, pyramid) of the last tracked frame
         self._init_global()
 
     # ------------------------------------------------------------------------------------------ set-up
@@ -241,8 +247,22 @@ class SlamSystem:
         return torch.as_tensor(rgb_u8, device=self.device).float() / 255.0
 
     # ------------------------------------------------------------------------------------------ tracking
+    def _tracking_image(self, fr: SlamFrame, dec) -> np.ndarray:
+        """The image a frame is tracked with (and, as a keyframe, tracked against): the deblurred one for
+        deblurred frames when ``track_on`` is ``deblurred``, else the observation."""
+        if self.cfg.track_on == "deblurred" and dec.frame_class == "deblurred" and dec.deblurred is not None:
+            return dec.deblurred
+        return fr.rgb
+
     def _track(self, fr: SlamFrame, image: np.ndarray, T_pred: np.ndarray) -> tuple[np.ndarray, Any, bool]:
-        """Pose estimate ``T_wc``, the last tracking result, and whether tracking succeeded."""
+        """Pose estimate ``T_wc``, the last tracking result, and whether tracking succeeded.
+
+        Two stages when ``track_previous`` is on and the previous frame was tracked: the frame is first aligned
+        to the previous frame (a short baseline, so the constant-velocity guess lies well inside the basin of
+        convergence), and that pose initialises the alignment to the last keyframe (fewer chained steps, less
+        drift). Against the keyframe alone, a guess a fraction of a millimetre off can settle in a neighbouring
+        minimum along a weakly constrained direction (a planar scene constrains only three degrees of freedom
+        geometrically); measured on the demo, `blurbench bench slam`."""
         from .tracking import prepare_frame, track
 
         tc = self.cfg.tracking
@@ -251,13 +271,24 @@ class SlamSystem:
         if kfr.pyramid is None:
             kfr.pyramid = prepare_frame(kfr.track_image, kfr.depth_m, self.K, tc.levels, self.device)
         cur = prepare_frame(image, fr.depth_m, self.K, tc.levels, self.device)
-        res = track(kfr.pyramid, cur, invert_T(kf.T_wc) @ T_pred, tc)
-        if not res.ok:  # retry from the keyframe pose (no motion prior) before giving up
+        T_init, f2f_ok = T_pred, False
+        prev = self._prev_track
+        if (self.cfg.track_previous and prev is not None and prev[0] == len(self.records) - 1
+                and not self.records[-1].keyframe):
+            T_prev = self.pose_of(self.records[-1])
+            r0 = track(prev[1], cur, invert_T(T_prev) @ T_pred, tc)
+            if r0.ok:
+                T_init, f2f_ok = T_prev @ r0.T_ref_cur, True
+        self._prev_track = None
+        res = track(kfr.pyramid, cur, invert_T(kf.T_wc) @ T_init, tc)
+        if not res.ok and not f2f_ok:  # retry from the keyframe pose (no motion prior) before giving up
             res2 = track(kfr.pyramid, cur, np.eye(4), tc)
             if res2.ok or _photometric_rms(res2) < _photometric_rms(res):
                 res = res2
-        ok = bool(res.ok)
-        T_wc = kf.T_wc @ res.T_ref_cur if ok else T_pred
+        ok = bool(res.ok) or f2f_ok
+        T_wc = kf.T_wc @ res.T_ref_cur if res.ok else T_init
+        if ok:
+            self._prev_track = (len(self.records), cur)
         if ok and self.cfg.refine_with_map and len(self.gmap):
             out = self._render(T_wc)
             rd = out.depth_normalised.cpu().numpy().astype(np.float32)
@@ -468,7 +499,7 @@ class SlamSystem:
         if dec.frame_class == "failed":
             T_wc = T_pred
         else:
-            image = dec.deblurred if (dec.frame_class == "deblurred" and dec.deblurred is not None) else fr.rgb
+            image = self._tracking_image(fr, dec)
             T_wc, res, track_ok = self._track(fr, image, T_pred)
             tracked = True
         stage["track"] = time.perf_counter() - ts
@@ -481,8 +512,7 @@ class SlamSystem:
             is_kf = False
         ts = time.perf_counter()
         if is_kf:
-            track_image = dec.deblurred if dec.deblurred is not None and dec.frame_class == "deblurred" else fr.rgb
-            kf = self._add_keyframe(fr, T_wc, dec, track_image, invert_T(ex.T_c_start_c_mid),
+            kf = self._add_keyframe(fr, T_wc, dec, self._tracking_image(fr, dec), invert_T(ex.T_c_start_c_mid),
                                     invert_T(ex.T_c_end_c_mid), None if res is None else res.information)
             ref, T_rel = kf.kf_id, np.eye(4)
         else:
@@ -702,7 +732,8 @@ class SlamSystem:
                           T_wc=np.asarray(d["T_wc"]), target_rgb=target,
                           depth_m=torch.as_tensor(fr.depth_m, device=self.device), frame_class=d["frame_class"],
                           model=model, exposure=d["exposure"].to(self.device))
-            fr.track_image = (target * 255).round().byte().cpu().numpy() if d["deblurred"] is not None else fr.rgb
+            fr.track_image = ((target * 255).round().byte().cpu().numpy()
+                              if d["deblurred"] is not None and self.cfg.track_on == "deblurred" else fr.rgb)
             fr.pyramid = None
             self.keyframes.append(kf)
             self.kf_frames[kf.kf_id] = fr

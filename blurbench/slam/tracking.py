@@ -10,8 +10,11 @@ Residuals (per selected reference pixel ``u`` with valid depth ``d``; OpenCV cam
 
     - photometric: ``r_I = I_cur(u') − (a · I_ref(u) + b)`` (intensity units, see *Intensity*);
     - geometric (the warped depth against the measured depth, as in DVO-SLAM / Kerl et al. 2013):
-      ``r_D = D_cur(u') − Z'`` (metres). ``I_cur`` and ``D_cur`` are sampled bilinearly; ``r_D`` is used only
-      where all four depth neighbours of ``u'`` are valid and in range (no averaging with 0 = invalid).
+      ``r_D = D_cur(u') − Z'`` (metres). ``I_cur`` is sampled bilinearly; ``D_cur(u') = 1 / ρ_cur(u')`` with the
+      inverse depth ``ρ = 1/D`` sampled bilinearly, because on a plane ``ρ`` is an affine function of the pixel
+      coordinates (so bilinear sampling is exact there) while ``D`` is not (sampling ``D`` biases the residual
+      on slanted surfaces; measured on the exact-depth demo, it doubled the frame-to-frame drift). ``r_D`` is used
+      only where all four depth neighbours of ``u'`` are valid and in range (no averaging with 0 = invalid).
 
 Robust weighting and normalisation
     Each residual type is divided by its robust scale, ``σ = 1.4826 · median |r|`` (MAD about zero, re-estimated
@@ -27,7 +30,7 @@ Optimisation
     increment of ``T_cur_ref``: ``T_cur_ref ← exp(δ) T_cur_ref``, i.e. ``T_ref_cur ← T_ref_cur exp(−δ)``, a
     right increment of ``T_ref_cur`` expressed in the current camera. Jacobians (analytic, batched over pixels):
     ``∂P/∂δ = [I | −[P]×]``, ``∂r_I/∂δ = gᵀ[I | −[P]×]`` with ``g = (∇I_cur)ᵀ ∂π/∂P``, i.e. ``(g, P × g)``;
-    ``∂r_D/∂δ`` the same with ``g = (∇D_cur)ᵀ ∂π/∂P − e_z``. A step is accepted when it lowers ``E`` (at the
+    ``∂r_D/∂δ`` the same with ``g = (∇D_cur)ᵀ ∂π/∂P − e_z``, ``∇D_cur = −D_cur² ∇ρ_cur``. A step is accepted when it lowers ``E`` (at the
     iteration's scales), else ``μ`` grows ×10 and the step is retried. Levels run coarsest first.
 
 Intensity
@@ -305,7 +308,7 @@ class TrackFrame:
     grad_x, grad_y: intensity gradients [intensity / pixel];
     K: ``[3, 3]`` float64 intrinsics per level (:func:`pyramid_intrinsics`);
     stack: ``[1, 7, H_l, W_l]`` the channels sampled when this frame is the *current* one
-    (I, ∂I/∂x, ∂I/∂y, D, ∂D/∂x, ∂D/∂y, depth-gradient validity);
+    (I, ∂I/∂x, ∂I/∂y, ρ = 1/D, ∂ρ/∂x, ∂ρ/∂y, depth-gradient validity; ρ and its gradients 0 where invalid);
     device, dtype: where and in what precision the tensors live.
     """
 
@@ -409,8 +412,10 @@ def prepare_frame(image: Any, depth_m: Any, K: np.ndarray, levels: int = 3, devi
         gxs.append(gx)
         gys.append(gy)
         if depths is not None:
-            dx, dy, dm = _depth_gradients(depths[lvl])
-            dd = depths[lvl]
+            _, _, dm = _depth_gradients(depths[lvl])  # validity: no depth edge or hole around the pixel
+            dd = torch.where(depths[lvl] > 0, 1.0 / depths[lvl].clamp_min(1e-12), torch.zeros_like(depths[lvl]))
+            dx, dy = _central_gradients(dd)
+            dx, dy = dx * dm, dy * dm
         else:
             dd = dx = dy = dm = torch.zeros_like(g)
         stacks.append(torch.stack([g, gx, gy, dd, dx, dy, dm], 0)[None].contiguous())
@@ -520,6 +525,7 @@ class _Eval:
     P: torch.Tensor
     samples: torch.Tensor
     Z: torch.Tensor
+    Dc: torch.Tensor  # current depth at the warped pixels, 1 / (sampled inverse depth) [m] (0 without depth)
     dscale: torch.Tensor  # depth-noise model Z'^p: r_D / dscale is the residual scaled to 1 m
 
 
@@ -542,14 +548,26 @@ def _evaluate(sel: _Level, cur: TrackFrame, level: int, M: np.ndarray, ab: np.nd
     r_I = s[0] - (ab[0] * sel.I + ab[1])
     m_I = inside
     if use_depth:
-        Dc = s[3]
-        m_D = inside & (s[6] > 0.999) & (Dc >= cfg.min_depth_m) & (Dc <= cfg.max_depth_m)
+        ok = s[6] > 0.999
+        Dc = torch.where(ok, 1.0 / torch.where(ok, s[3], torch.ones_like(s[3])), torch.zeros_like(s[3]))
+        m_D = inside & ok & (Dc >= cfg.min_depth_m) & (Dc <= cfg.max_depth_m)
         r_D = Dc - Z
     else:
         m_D = torch.zeros_like(inside)
         r_D = torch.zeros_like(r_I)
+        Dc = torch.zeros_like(r_I)
     dscale = zs.pow(cfg.depth_noise_power) if cfg.depth_noise_power != 0 else torch.ones_like(zs)
-    return _Eval(r_I=r_I, m_I=m_I, r_D=r_D, m_D=m_D, P=P, samples=s, Z=Z, dscale=dscale)
+    return _Eval(r_I=r_I, m_I=m_I, r_D=r_D, m_D=m_D, P=P, samples=s, Z=Z, Dc=Dc, dscale=dscale)
+
+
+def _depth_residual_grad(e: _Eval, m: torch.Tensor, K: np.ndarray) -> torch.Tensor:
+    """``[n, 3]``: ``g`` of ``∂r_D/∂δ = (g, P × g)`` over the pixels ``m``: ``(∇D_cur)ᵀ ∂π/∂P − e_z`` with the image
+    gradient of the current depth ``∇D_cur = −D_cur² ∇ρ_cur`` (``ρ`` = inverse depth, the sampled channel)."""
+    s = e.samples[:, m]
+    d2 = e.Dc[m] ** 2
+    g = _proj_grad(-d2 * s[4], -d2 * s[5], e.P[m], K)
+    g[:, 2] -= 1.0
+    return g
 
 
 def _pose_jac(g: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
@@ -604,12 +622,9 @@ def _normal_equations(e: _Eval, sel: _Level, cur: TrackFrame, level: int, sc: _S
         gs += Jd.T.matmul((w * x).double()).cpu()
     if cfg.depth_weight > 0 and bool(e.m_D.any()):
         m = e.m_D
-        s = e.samples[:, m]
         P = e.P[m]
-        gvec = _proj_grad(s[4], s[5], P, K)
-        gvec[:, 2] -= 1.0
         ds = sc.sD * e.dscale[m]
-        J6 = _pose_jac(gvec, P) / ds[:, None]
+        J6 = _pose_jac(_depth_residual_grad(e, m, K), P) / ds[:, None]
         x = e.r_D[m] / ds
         w = cfg.depth_weight * robust_weights(x, cfg.kernel, cfg.huber_k_depth, cfg.student_t_nu)
         Jd = J6.double()
