@@ -62,8 +62,9 @@
 //      ∂rgb/∂c_i = α_i T_i,   ∂depth/∂z_i = α_i T_i,
 //      ∂L/∂α_i = gC·(c_i T_i - S_i/(1-α_i)) + gD (z_i T_i - SD_i/(1-α_i)) - gT T_final/(1-α_i).
 //    The forward stores T_final and n_contrib (one past the last contributor's position in the tile list) per
-//    pixel, and the row spans of every list entry it visited (two bytes per tile row; the backward visits only
-//    entries before the tile's largest n_contrib, all of which the forward visited); the backward walks each tile's list from the back, per pixel from n_contrib-1 down to 0, recomputes
+//    pixel, and the row spans of every list entry it visited (its row range, then two bytes per tile row; the
+//    backward visits only entries before the tile's largest n_contrib, all of which the forward visited); the
+//    backward walks each tile's list from the back, per pixel from n_contrib-1 down to 0, recomputes
 //    α_i, recovers T_i = T_{i+1}/(1-α_i) (T_n = T_final) and accumulates S, SD on the way (float32, eight
 //    pixels at a time; per Gaussian the tile's sum goes into a double accumulator). Where
 //    raw_i <= 0.99 (the clamp passes the gradient, as torch's clamp does at equality) ∂L/∂raw = ∂L/∂α and
@@ -888,7 +889,8 @@ std::vector<torch::Tensor> raster_backward(torch::Tensor means2d, torch::Tensor 
                                            torch::Tensor colors, torch::Tensor depths, torch::Tensor offsets,
                                            torch::Tensor ids, torch::Tensor tfin, torch::Tensor ncon,
                                            torch::Tensor thr_t, torch::Tensor span_t, torch::Tensor full_t,
-                                           torch::Tensor rows_t, torch::Tensor g_rgb, torch::Tensor g_depth, torch::Tensor g_t,
+                                           torch::Tensor rows_t, torch::Tensor g_rgb, torch::Tensor g_depth,
+                                           torch::Tensor g_t,
                                            int64_t W, int64_t H, int64_t nthreads) {
   const int64_t N = means2d.size(0);
   const int64_t P = W * H;
