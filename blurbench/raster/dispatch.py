@@ -17,7 +17,7 @@ from typing import Callable
 import torch
 
 from .reference import rasterize_reference
-from .types import RasterOutput
+from .types import RasterOutput, hand_grad_over
 
 BACKENDS: dict[str, Callable[..., RasterOutput]] = {"reference": rasterize_reference}
 """Implemented back-ends by name; each takes :func:`rasterize`'s arguments (without ``backend``)."""
@@ -135,11 +135,5 @@ def _rasterize_sh(fn, means, quats, log_scales, opacity_logits, coeffs, T_cw, K,
     means2d = torch.stack([o.means2d.detach() for o in outs])
     for k, o in enumerate(outs):  # hand each camera's screen-space gradient to the stacked tensor
         if o.means2d.requires_grad:
-            o.means2d.register_hook(lambda g, k=k: _set_row_grad(means2d, k, g))
+            hand_grad_over(o.means2d, means2d, dst_row=k)
     return stack_outputs(outs, means2d)
-
-
-def _set_row_grad(t: torch.Tensor, k: int, g: torch.Tensor) -> None:
-    if t.grad is None:
-        t.grad = torch.zeros_like(t)
-    t.grad[k] = g.detach()

@@ -35,7 +35,7 @@ from types import ModuleType
 import torch
 
 from .reference import convert_inputs, finish_output, rasterize_reference, se3_exp_torch, stack_outputs
-from .types import RasterOutput
+from .types import RasterOutput, hand_grad_over
 
 
 def gsplat_module() -> ModuleType:
@@ -68,8 +68,6 @@ def rasterize_with(gs: ModuleType, means, quats, log_scales, opacity_logits, col
     # means2d in our pixel convention; gsplat's own tensor (the one it rasterised from) hands its gradient over
     means2d_gs = meta["means2d"]
     means2d = (means2d_gs - 0.5).detach()
-    if means2d_gs.requires_grad:
-        means2d_gs.register_hook(lambda g: setattr(means2d, "grad", g.detach().clone()))
     radii = meta["radii"]
     if radii.dim() == 3:  # gsplat >= 1.5: per-axis radii
         radii = radii.amax(-1)
@@ -82,10 +80,12 @@ def rasterize_with(gs: ModuleType, means, quats, log_scales, opacity_logits, col
                                   T_final, W, H, c["background"]))
     if c["single"]:
         out = outs[0]
+        out.means2d = means2d[0]
         if means2d_gs.requires_grad:
-            out.means2d = means2d[0]
-            means2d_gs.register_hook(lambda g: setattr(out.means2d, "grad", g[0].detach().clone()))
+            hand_grad_over(means2d_gs, out.means2d, src_row=0)
         return out
+    if means2d_gs.requires_grad:
+        hand_grad_over(means2d_gs, means2d)
     return stack_outputs(outs, means2d)
 
 

@@ -38,3 +38,26 @@ class RasterOutput:
     visible: torch.Tensor
     means2d: torch.Tensor
     depths: torch.Tensor
+
+
+def hand_grad_over(src: torch.Tensor, dst: torch.Tensor, src_row: int | None = None,
+                   dst_row: int | None = None) -> None:
+    """Make ``dst.grad`` receive ``src``'s gradient at the next backward pass.
+
+    For a ``means2d`` a back-end returns that is not the very tensor the image was computed from (a detached copy
+    in another pixel convention, or a stack of per-camera tensors): ``src`` is the tensor in the graph, ``dst`` the
+    one returned; ``src_row`` takes one row of ``src``'s gradient, ``dst_row`` writes into one row of ``dst.grad``
+    (zeros elsewhere until their own rows arrive).
+    """
+
+    def hook(g: torch.Tensor) -> None:
+        g = (g if src_row is None else g[src_row]).detach()
+        if dst_row is None:
+            dst.grad = g.clone()
+            return
+        if dst.grad is None:
+            dst.grad = torch.zeros_like(dst)
+        dst.grad[dst_row] = g
+
+    src.register_hook(hook)
+
