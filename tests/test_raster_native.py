@@ -243,3 +243,85 @@ def test_native_matches_independent_brute_force_loop():
     np.testing.assert_allclose(out.depth.numpy(), dep, rtol=0, atol=1e-4)
     np.testing.assert_allclose(out.alpha.numpy(), alp, rtol=0, atol=2e-5)
     assert (alp > 0).mean() > 0.5
+
+
+ISAS = tuple(native.load_raster().supported_tile_isas()) if native.load_raster() is not None else ()
+
+
+@pytest.fixture
+def tile_isa(request):
+    """Runs a test with the compositing tile loops compiled for one instruction set, then restores auto."""
+    k = native.load_raster()
+    k.set_tile_isa(request.param)
+    try:
+        yield request.param
+    finally:
+        k.set_tile_isa("auto")
+
+
+@pytest.mark.parametrize("tile_isa", ISAS, indirect=True)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_every_tile_instruction_set_equals_reference(tile_isa, seed):
+    """The tile loops exist three times (baseline, AVX2 + FMA, AVX-512 + FMA; raster_tiles.inc): each one this
+    CPU runs matches the reference, forward and every gradient, on the edge-case scene and on a saturating one."""
+    assert native.load_raster().tile_isa() == tile_isa
+    W, H = 97, 61
+    K = _K(0.9 * W, 0.9 * W, (W - 1) / 2 + 0.3, (H - 1) / 2 - 0.2)
+    T = _pose(seed)
+    params = _scene(500, seed, W, H, T, K)
+    pd = torch.tensor([0.01, -0.02, 0.015, 0.02, -0.01, 0.005]) * seed
+    w = _loss_weights((H, W), seed)
+    bg = torch.tensor([0.2, 0.5, 0.8])
+    ref = _run(rasterize_reference, params, T, K, W, H, pd, bg, w)
+    _compare(ref, _run(rasterize_native, params, T, K, W, H, pd, bg, w))
+
+
+def test_tile_instruction_sets_agree_to_the_last_bits():
+    """FMA changes roundings only: the instruction sets agree with the baseline far inside the reference
+    tolerances (images to 1e-6, gradients to 1e-5 of their scale), and the baseline is deterministic."""
+    k = native.load_raster()
+    W, H = 97, 61
+    K = _K(0.9 * W, 0.9 * W, (W - 1) / 2, (H - 1) / 2)
+    T = _pose(3)
+    params = _scene(500, 3, W, H, T, K)
+    w = _loss_weights((H, W), 3)
+    pd = torch.zeros(6)
+    runs = {}
+    try:
+        for isa in ISAS + ("baseline",):
+            k.set_tile_isa(isa)
+            runs.setdefault(isa, []).append(_run(rasterize_native, params, T, K, W, H, pd, None, w))
+    finally:
+        k.set_tile_isa("auto")
+    (b0, gb0), (b1, gb1) = runs["baseline"]
+    assert torch.equal(b0.rgb, b1.rgb) and all(torch.equal(x, y) for x, y in zip(gb0, gb1))
+    for isa in ISAS:
+        out, grads = runs[isa][0]
+        assert (out.rgb - b0.rgb).abs().max().item() <= 1e-6, isa
+        assert (out.depth - b0.depth).abs().max().item() <= 1e-5, isa
+        for name, x, y in zip(GRAD_NAMES, grads, gb0):
+            assert (x - y).abs().max().item() <= 1e-5 * y.abs().max().item() + 1e-12, (isa, name)
+
+
+def test_tile_instruction_set_choice_and_errors(monkeypatch):
+    k = native.load_raster()
+    assert ISAS[0] == "baseline" and k.tile_isa() == ISAS[-1]  # auto: the best this CPU runs
+    with pytest.raises(RuntimeError, match="unknown tile instruction set 'sse9'"):
+        k.set_tile_isa("sse9")
+    assert k.tile_isa() == ISAS[-1]  # a refused name changes nothing
+    if "avx512" not in ISAS:
+        with pytest.raises(RuntimeError, match="not supported by this CPU"):
+            k.set_tile_isa("avx512")
+    native.load_raster.cache_clear()
+    try:
+        monkeypatch.setenv("BLURBENCH_RASTER_ISA", "baseline")
+        assert native.load_raster().tile_isa() == "baseline"
+        native.load_raster.cache_clear()
+        monkeypatch.setenv("BLURBENCH_RASTER_ISA", "sse9")
+        with pytest.raises(ValueError, match=r"BLURBENCH_RASTER_ISA='sse9'.*supported here: auto, baseline"):
+            native.load_raster()
+    finally:
+        monkeypatch.delenv("BLURBENCH_RASTER_ISA")
+        native.load_raster.cache_clear()
+        native.load_raster().set_tile_isa("auto")
+    assert native.load_raster().tile_isa() == ISAS[-1]

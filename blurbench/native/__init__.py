@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 
 SOURCES = ("splat.cpp",)
 KERNEL_VERSION = 2  # bump when a kernel's signature changes
-RASTER_SOURCES = ("raster.cpp",)
+RASTER_SOURCES = ("raster.cpp", "raster_tiles.inc")  # the .inc is #included by raster.cpp (digest only)
 RASTER_KERNEL_VERSION = 2  # bump when raster.cpp's signature changes
 RASTER_CFLAGS = ("-O3", "-fopenmp", "-ffp-contract=off")  # no FMA contraction: the same rounding as torch
 
@@ -92,10 +92,22 @@ def load() -> Any | None:
 def load_raster() -> Any | None:
     """The compiled Gaussian rasteriser kernel (``raster.cpp``: projection and compositing, forward and
     backward), or None when it cannot be had (a warning says why, once; ``BLURBENCH_NATIVE=0`` disables it
-    too). Its name and build folder carry a digest of the source and flags (:func:`source_digest`), so a
-    changed ``raster.cpp`` is always rebuilt rather than a stale cached module loaded."""
+    too). Its name and build folder carry a digest of the sources and flags (:func:`source_digest`), so a
+    changed ``raster.cpp`` or ``raster_tiles.inc`` is always rebuilt rather than a stale cached module loaded.
+
+    The compositing tile loops are compiled for three instruction sets (baseline, AVX2 + FMA, AVX-512 + FMA)
+    and the best one the CPU supports runs; ``BLURBENCH_RASTER_ISA=baseline|avx2|avx512|auto`` overrides that
+    (an unsupported or unknown name raises ``ValueError``). ``mod.tile_isa()`` says which one runs."""
     name = _raster_name()
-    return _build(name, RASTER_SOURCES, build_dir() / "raster" / name, "native raster kernel", RASTER_CFLAGS)
+    mod = _build(name, RASTER_SOURCES[:1], build_dir() / "raster" / name, "native raster kernel", RASTER_CFLAGS)
+    isa = os.environ.get("BLURBENCH_RASTER_ISA")
+    if mod is not None and isa:
+        try:
+            mod.set_tile_isa(isa)
+        except RuntimeError as e:
+            raise ValueError(f"BLURBENCH_RASTER_ISA={isa!r}: {str(e).splitlines()[0]} (supported here: "
+                             f"{', '.join(['auto'] + list(mod.supported_tile_isas()))})") from None
+    return mod
 
 
 @contextlib.contextmanager

@@ -52,10 +52,13 @@
 //    over the tile list: the image is unchanged, only the work on pixels that get exactly 0 is skipped.
 //    Per tile the loop runs Gaussian-outer, pixel-inner over per-pixel state (T, rgb, depth, last
 //    contributor), and stops when every pixel of the tile has T < 1e-4. The pixels of a row span are processed
-//    eight at a time (GCC vector extensions; SSE2 code plus an AVX2 clone chosen at run time by
-//    target_clones, no -march flag), with a vectorised exp (vexp: ≤ 2e-7 relative error, the one place where
-//    the arithmetic is not the reference's float32 operation sequence; torch's own exp is not correctly
-//    rounded either).
+//    eight at a time (GCC vector extensions), with a vectorised exp (vexp: ≤ 2e-7 relative error, the one place
+//    where the arithmetic is not the reference's float32 operation sequence; torch's own exp is not correctly
+//    rounded either). These tile loops live in raster_tiles.inc, compiled three times: for the baseline
+//    (SSE2 on x86-64), for AVX2 + FMA and for AVX-512 F/VL + FMA (still eight lanes: the 32 registers and mask
+//    registers are what help), under #pragma GCC target (no -march flag); the best the CPU supports runs
+//    (__builtin_cpu_supports), set_tile_isa overrides it. With FMA, the sums of products in the accumulations
+//    and vexp round once instead of twice (last-bit differences; the baseline is the unfused sequence).
 //    Backward (upstream gradients gC [3], gD, gT per pixel for rgb, depth, T_final). For contributor i, with
 //    S_i = Σ_{j>i} c_j α_j T_j and SD_i = Σ_{j>i} z_j α_j T_j (the part composited behind i), and using
 //    ∂T_j/∂α_i = -T_j/(1-α_i) for j > i and ∂T_final/∂α_i = -T_final/(1-α_i):
@@ -85,7 +88,13 @@
 #include <cmath>
 #include <cstdint>
 #include <limits>
+#include <string>
 #include <vector>
+#if defined(__x86_64__) && defined(__GNUC__)
+#include <immintrin.h>
+#elif defined(__SSE2__)
+#include <emmintrin.h>
+#endif
 
 namespace {
 
@@ -305,68 +314,16 @@ inline bool col_range(const Rec& r, int64_t i, int64_t tj0, int64_t tj1, int64_t
   return true;
 }
 
-// ---- SIMD over the pixels of a row span (GCC/Clang vector extensions: SSE2 by default, AVX2 in the clone) ----
+// ---- SIMD over the pixels of a row span: the tile loops of raster_tiles.inc, compiled once per instruction set ----
 
 constexpr int VW = 8;        // lanes
 constexpr int RS = TILE + VW;  // row stride of the per-tile pixel state (a span chunk never leaves its row)
 constexpr int TS = TILE * RS;
 typedef float v8f __attribute__((vector_size(VW * 4)));
 typedef int32_t v8i __attribute__((vector_size(VW * 4)));
+typedef int32_t v4i __attribute__((vector_size(16)));
 
 #define BB_INLINE static inline __attribute__((always_inline))
-
-BB_INLINE v8f vload(const float* p) {
-  v8f v;
-  __builtin_memcpy(&v, p, sizeof v);
-  return v;
-}
-BB_INLINE void vstore(float* p, v8f v) { __builtin_memcpy(p, &v, sizeof v); }
-BB_INLINE v8i vloadi(const int32_t* p) {
-  v8i v;
-  __builtin_memcpy(&v, p, sizeof v);
-  return v;
-}
-BB_INLINE void vstorei(int32_t* p, v8i v) { __builtin_memcpy(p, &v, sizeof v); }
-BB_INLINE bool any(v8i m) {
-  int32_t r = 0;
-  for (int q = 0; q < VW; ++q) r |= m[q];
-  return r != 0;
-}
-BB_INLINE v8f splat(float x) { return v8f{} + x; }
-
-// exp(x) for float32 lanes (Cody-Waite reduction by ln 2, degree-6 minimax polynomial of Cephes' expf):
-// relative error below 2e-7 (about 2 ulp; torch's own vectorised exp is within 1 ulp), exact at x = 0, for
-// VEXP_LO <= x <= 88; x is clamped to that range. The callers only use lanes with x >= the skip threshold
-// ln(ALPHA_MIN/σ) - 0.01 >= -5.56 (σ <= 1); the clamp keeps every other (masked) lane's arithmetic clear of
-// subnormal numbers, which are slow. Lanes given NaN return NaN (the callers' α test masks them out).
-constexpr float VEXP_LO = -30.0f;
-template <typename VF, typename VI>
-BB_INLINE VF vexp_t(VF x) {
-  x = x > 88.3762626647949f ? VF{} + 88.3762626647949f : x;
-  x = x < VEXP_LO ? VF{} + VEXP_LO : x;
-  const VF fx = x * 1.44269504088896341f + 0.5f;
-  VI n = __builtin_convertvector(fx, VI);  // truncation; make it floor
-  const VI gt = __builtin_convertvector(n, VF) > fx;
-  n = n + gt;  // gt lanes are -1
-  const VF nf = __builtin_convertvector(n, VF);
-  VF r = x - nf * 0.693359375f;
-  r = r - nf * -2.12194440e-4f;
-  const VF r2 = r * r;
-  VF p = VF{} + 1.9875691500e-4f;
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
-  p = p * r2 + r + 1.0f;
-  const VI bits = (n + 127) << 23;
-  VF scale;
-  __builtin_memcpy(&scale, &bits, sizeof scale);
-  const VF out = p * scale;
-  const VI nan = x != x;
-  return nan ? x : out;
-}
-BB_INLINE v8f vexp(v8f x) { return vexp_t<v8f, v8i>(x); }
 
 const v8f LANE_F = {0, 1, 2, 3, 4, 5, 6, 7};
 const v8i LANE_I = {0, 1, 2, 3, 4, 5, 6, 7};
@@ -376,164 +333,92 @@ struct FwdState {
   int32_t last[TS];
 };
 
+struct BwdState {
+  float T[TS], S0[TS], S1[TS], S2[TS], SD[TS], g0[TS], g1[TS], g2[TS], gD[TS], gT[TS];
+  int32_t last[TS];
+};
+
 // Row spans of a tile's list entries, kept from the forward for the backward: entry k's record starts at
 // rows[k * SPAN_REC] with the first and last tile row it reaches (NO_SPAN: none), then, for tile row ii, the
 // first and last tile column of its span at [2 + 2 ii], [3 + 2 ii] (NO_SPAN: none).
 constexpr int SPAN_REC = 2 + 2 * TILE;
 constexpr uint8_t NO_SPAN = 255;
 
-// Front-to-back compositing of one tile (n depth-sorted Gaussians), Gaussian-outer, pixel-inner; records the
-// row spans of every Gaussian it visits in rows (the backward visits no other).
-__attribute__((target_clones("avx2", "default"))) void forward_tile(const Rec* buf, int64_t n, int64_t ti0,
-                                                                       int64_t ti1, int64_t tj0, int64_t tj1,
-                                                                       FwdState& S, uint8_t* rows) {
-  const int64_t nrows = ti1 - ti0 + 1, tw = tj1 - tj0 + 1;
-  for (int64_t q = 0; q < TS; ++q) {
-    S.T[q] = 1.0f;
-    S.c0[q] = S.c1[q] = S.c2[q] = S.d[q] = 0.0f;
-    S.last[q] = 0;
-  }
-  int64_t alive = nrows * tw;
-  for (int64_t k = 0; k < n && alive > 0; ++k) {
-    const Rec& r = buf[k];
-    uint8_t* span = rows + k * SPAN_REC;
-    std::fill(span, span + SPAN_REC, NO_SPAN);
-    int64_t i0, i1;
-    if (!row_range(r, ti0, ti1, i0, i1)) continue;
-    span[0] = static_cast<uint8_t>(i0 - ti0);
-    span[1] = static_cast<uint8_t>(i1 - ti0);
-    span += 2;
-    const v8i kk = v8i{} + static_cast<int32_t>(k + 1);
-    v8i died_all{};  // lanes whose transmittance fell below T_MIN at this Gaussian (-1 each)
-    for (int64_t i = i0; i <= i1; ++i) {
-      int64_t j0, j1;
-      if (!col_range(r, i, tj0, tj1, j0, j1)) continue;
-      span[2 * (i - ti0)] = static_cast<uint8_t>(j0 - tj0);
-      span[2 * (i - ti0) + 1] = static_cast<uint8_t>(j1 - tj0);
-      const float dy = float(i) - r.v;
-      const float cdy = r.C * dy * dy;  // (A dx dx + C dy dy): C*dy*dy is one left-to-right product
-      const int64_t base = (i - ti0) * RS - tj0;
-      for (int64_t jj = j0; jj <= j1; jj += VW) {
-        const int64_t l = base + jj;
-        const v8i inside = LANE_I < static_cast<int32_t>(j1 - jj + 1);
-        const v8f T = vload(S.T + l);
-        const v8f dx = (splat(float(jj)) + LANE_F) - r.u;
-        const v8f pw = -0.5f * (r.A * dx * dx + cdy) - r.B * dx * dy;
-        v8i m = inside & (T >= T_MIN) & ~(pw < r.thr);
-        if (!any(m)) continue;
-        const v8f raw = r.op * vexp(pw);
-        const v8f a = ALPHA_MAX < raw ? splat(ALPHA_MAX) : raw;  // std::min(raw, 0.99) (NaN stays NaN)
-        m &= a >= ALPHA_MIN;
-        if (!any(m)) continue;
-        const v8f w = a * T;
-        vstore(S.c0 + l, m ? vload(S.c0 + l) + w * r.c0 : vload(S.c0 + l));
-        vstore(S.c1 + l, m ? vload(S.c1 + l) + w * r.c1 : vload(S.c1 + l));
-        vstore(S.c2 + l, m ? vload(S.c2 + l) + w * r.c2 : vload(S.c2 + l));
-        vstore(S.d + l, m ? vload(S.d + l) + w * r.z : vload(S.d + l));
-        const v8f Tn = T * (1.0f - a);
-        vstore(S.T + l, m ? Tn : T);
-        vstorei(S.last + l, m ? kk : vloadi(S.last + l));
-        died_all += m & ~(Tn >= T_MIN);
-      }
-    }
-    for (int q = 0; q < VW; ++q) alive += died_all[q];  // died lanes are -1
-  }
+// The tile loops, once per instruction set (the same source, raster_tiles.inc, in three namespaces; chosen at
+// run time by tile_isa(), overridable with set_tile_isa for tests and benchmarks). BB_ISA: 0 = the compiler's
+// baseline (SSE2 on x86-64, whatever the target has elsewhere), 1 = AVX2 + FMA, 2 = AVX-512 (F + VL; eight lanes
+// still, but 32 vector registers and mask registers for the blends) + FMA.
+namespace isa_base {
+#define BB_ISA 0
+#include "raster_tiles.inc"
+#undef BB_ISA
+}  // namespace isa_base
+
+#if defined(__x86_64__) && defined(__GNUC__)
+#define BB_HAVE_X86_ISAS 1
+#pragma GCC push_options
+#pragma GCC target("avx2,fma")
+namespace isa_avx2 {
+#define BB_ISA 1
+#include "raster_tiles.inc"
+#undef BB_ISA
+}  // namespace isa_avx2
+#pragma GCC pop_options
+#pragma GCC push_options
+#pragma GCC target("avx512f,avx512vl,avx2,fma")
+namespace isa_avx512 {
+#define BB_ISA 2
+#include "raster_tiles.inc"
+#undef BB_ISA
+}  // namespace isa_avx512
+#pragma GCC pop_options
+#endif
+
+const char* const ISA_NAMES[] = {"baseline", "avx2", "avx512"};
+
+// The best instruction set this CPU (and OS) supports among the compiled ones.
+int best_tile_isa() {
+#ifdef BB_HAVE_X86_ISAS
+  __builtin_cpu_init();
+  const bool fma = __builtin_cpu_supports("fma") && __builtin_cpu_supports("avx2");
+  if (fma && __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl")) return 2;
+  if (fma) return 1;
+#endif
+  return 0;
 }
 
-struct BwdState {
-  float T[TS], S0[TS], S1[TS], S2[TS], SD[TS], g0[TS], g1[TS], g2[TS], gD[TS], gT[TS];
-  int32_t last[TS];
-};
+int g_tile_isa = -1;  // -1: not chosen yet (best_tile_isa on first use)
 
-BB_INLINE double hsum(v8f v) {
-  double s = 0;
-  for (int q = 0; q < VW; ++q) s += v[q];
-  return s;
+int tile_isa() {
+  if (g_tile_isa < 0) g_tile_isa = best_tile_isa();
+  return g_tile_isa;
 }
 
-// Back-to-front gradient walk of one tile, eight pixels at a time, in float32 (the recovered transmittances
-// T_i = T_{i+1}/(1-α_i) and the sums behind each contributor carry a relative error of about (number of
-// contributors) x 6e-8, far inside what the gradients need); adds each Gaussian's tile sum into the double
-// accumulator acc (record NG per Gaussian).
-__attribute__((target_clones("avx2", "default"))) void backward_tile(const Rec* buf, int32_t maxlast, int64_t ti0,
-                                                                        int64_t ti1, int64_t tj0, int64_t tj1,
-                                                                        const uint8_t* rows, BwdState& S,
-                                                                        double* acc) {
-  const v8f zero{};
-  for (int64_t k = maxlast - 1; k >= 0; --k) {
-    const Rec& r = buf[k];
-    // the accumulator rows are scattered over the Gaussians: fetch the next one's while this one is summed
-    if (k > 0) {
-      __builtin_prefetch(acc + static_cast<size_t>(buf[k - 1].gid) * NG, 1);
-      __builtin_prefetch(acc + static_cast<size_t>(buf[k - 1].gid) * NG + NG - 1, 1);
-    }
-    const uint8_t* rec = rows + k * SPAN_REC;
-    if (rec[0] == NO_SPAN) continue;
-    const uint8_t* span = rec + 2;
-    v8f G0{}, G1{}, G2{}, G3{}, G4{}, G5{}, G6{}, G7{}, G8{}, G9{};
-    bool touched = false;
-    const v8i kk = v8i{} + static_cast<int32_t>(k);
-    for (int64_t i = ti0 + rec[0]; i <= ti0 + rec[1]; ++i) {
-      if (span[2 * (i - ti0)] == NO_SPAN) continue;
-      const int64_t j0 = tj0 + span[2 * (i - ti0)], j1 = tj0 + span[2 * (i - ti0) + 1];
-      const float dy = float(i) - r.v;
-      const float cdy = r.C * dy * dy;
-      const int64_t base = (i - ti0) * RS - tj0;
-      for (int64_t jj = j0; jj <= j1; jj += VW) {
-        const int64_t l = base + jj;
-        v8i m = (LANE_I < static_cast<int32_t>(j1 - jj + 1)) & (kk < vloadi(S.last + l));
-        if (!any(m)) continue;
-        const v8f dx = (splat(float(jj)) + LANE_F) - r.u;
-        const v8f pw = -0.5f * (r.A * dx * dx + cdy) - r.B * dx * dy;
-        m &= ~(pw < r.thr);
-        if (!any(m)) continue;
-        const v8f Gf = vexp(pw);
-        const v8f raw = r.op * Gf;
-        const v8f a = ALPHA_MAX < raw ? splat(ALPHA_MAX) : raw;  // std::min(raw, 0.99)
-        m &= a >= ALPHA_MIN;
-        if (!any(m)) continue;
-        touched = true;
-        const v8i mu = m & (raw <= ALPHA_MAX);  // the clamp passes the gradient
-        const v8f inv = 1.0f / (1.0f - a);
-        const v8f T = vload(S.T + l);
-        const v8f Ti = T * inv;  // transmittance in front of k
-        const v8f w = a * Ti;
-        const v8f gC0 = vload(S.g0 + l), gC1 = vload(S.g1 + l), gC2 = vload(S.g2 + l), gD = vload(S.gD + l);
-        const v8f S0 = vload(S.S0 + l), S1 = vload(S.S1 + l), S2 = vload(S.S2 + l), SD = vload(S.SD + l);
-        G6 += m ? gC0 * w : zero;
-        G7 += m ? gC1 * w : zero;
-        G8 += m ? gC2 * w : zero;
-        G9 += m ? gD * w : zero;
-        const v8f dA = gC0 * (r.c0 * Ti - S0 * inv) + gC1 * (r.c1 * Ti - S1 * inv) + gC2 * (r.c2 * Ti - S2 * inv) +
-                       gD * (r.z * Ti - SD * inv) - vload(S.gT + l) * inv;
-        vstore(S.S0 + l, m ? S0 + r.c0 * w : S0);
-        vstore(S.S1 + l, m ? S1 + r.c1 * w : S1);
-        vstore(S.S2 + l, m ? S2 + r.c2 * w : S2);
-        vstore(S.SD + l, m ? SD + r.z * w : SD);
-        vstore(S.T + l, m ? Ti : T);
-        const v8f gp = dA * raw;  // ∂L/∂power
-        G5 += mu ? dA * Gf : zero;
-        G0 += mu ? gp * (r.A * dx + r.B * dy) : zero;
-        G1 += mu ? gp * (r.B * dx + r.C * dy) : zero;
-        G2 += mu ? gp * (-0.5f * dx * dx) : zero;
-        G3 += mu ? gp * (-dx * dy) : zero;
-        G4 += mu ? gp * (-0.5f * dy * dy) : zero;
-      }
-    }
-    if (touched) {
-      double* dst = acc + static_cast<size_t>(r.gid) * NG;
-      dst[0] += hsum(G0);
-      dst[1] += hsum(G1);
-      dst[2] += hsum(G2);
-      dst[3] += hsum(G3);
-      dst[4] += hsum(G4);
-      dst[5] += hsum(G5);
-      dst[6] += hsum(G6);
-      dst[7] += hsum(G7);
-      dst[8] += hsum(G8);
-      dst[9] += hsum(G9);
-    }
-  }
+// Names of the tile loops' instruction sets this CPU can run, baseline first.
+std::vector<std::string> supported_tile_isas() {
+  std::vector<std::string> out;
+  for (int q = 0; q <= best_tile_isa(); ++q) out.emplace_back(ISA_NAMES[q]);
+  return out;
+}
+
+void forward_tile(const Rec* buf, int64_t n, int64_t ti0, int64_t ti1, int64_t tj0, int64_t tj1, FwdState& S,
+                  uint8_t* rows) {
+#ifdef BB_HAVE_X86_ISAS
+  const int isa = tile_isa();
+  if (isa == 2) return isa_avx512::forward_tile(buf, n, ti0, ti1, tj0, tj1, S, rows);
+  if (isa == 1) return isa_avx2::forward_tile(buf, n, ti0, ti1, tj0, tj1, S, rows);
+#endif
+  isa_base::forward_tile(buf, n, ti0, ti1, tj0, tj1, S, rows);
+}
+
+void backward_tile(const Rec* buf, int32_t maxlast, int64_t ti0, int64_t ti1, int64_t tj0, int64_t tj1,
+                   const uint8_t* rows, BwdState& S, double* acc) {
+#ifdef BB_HAVE_X86_ISAS
+  const int isa = tile_isa();
+  if (isa == 2) return isa_avx512::backward_tile(buf, maxlast, ti0, ti1, tj0, tj1, rows, S, acc);
+  if (isa == 1) return isa_avx2::backward_tile(buf, maxlast, ti0, ti1, tj0, tj1, rows, S, acc);
+#endif
+  isa_base::backward_tile(buf, maxlast, ti0, ti1, tj0, tj1, rows, S, acc);
 }
 
 }  // namespace
@@ -1005,6 +890,29 @@ std::vector<torch::Tensor> raster_backward(torch::Tensor means2d, torch::Tensor 
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   namespace py = pybind11;
+  g_tile_isa = best_tile_isa();  // chosen once, before any OpenMP thread reads it
+  m.def("tile_isa", []() { return std::string(ISA_NAMES[tile_isa()]); },
+        "instruction set the compositing tile loops run with (baseline, avx2, avx512)");
+  m.def("supported_tile_isas", &supported_tile_isas, "instruction sets of the tile loops this CPU can run");
+  m.def(
+      "set_tile_isa",
+      [](const std::string& name) {
+        if (name == "auto") {
+          g_tile_isa = best_tile_isa();
+          return;
+        }
+        const int best = best_tile_isa();
+        for (int q = 0; q <= 2; ++q) {
+          if (name != ISA_NAMES[q]) continue;
+          TORCH_CHECK(q <= best, "tile instruction set '", name, "' is not supported by this CPU (best: ",
+                      ISA_NAMES[best], ")");
+          g_tile_isa = q;
+          return;
+        }
+        TORCH_CHECK(false, "unknown tile instruction set '", name, "'; choose auto, baseline, avx2 or avx512");
+      },
+      "choose the tile loops' instruction set: auto (the best supported), baseline, avx2 or avx512",
+      py::arg("name"));
   m.def("project_forward", &project_forward, "Gaussian projection, forward (see raster.cpp)", py::arg("means"),
         py::arg("quats"), py::arg("scales"), py::arg("opac"), py::arg("T_cw"), py::arg("K"), py::arg("width"),
         py::arg("height"), py::arg("near"), py::arg("far"), py::arg("nthreads") = 0);
