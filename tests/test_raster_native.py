@@ -325,3 +325,19 @@ def test_tile_instruction_set_choice_and_errors(monkeypatch):
         native.load_raster.cache_clear()
         native.load_raster().set_tile_isa("auto")
     assert native.load_raster().tile_isa() == ISAS[-1]
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 5000])
+def test_depth_order_radix_sort_equals_stable_sorts(n):
+    """project_forward's radix sort of the visible depths against std::stable_sort and torch's stable argsort:
+    ties (by index), negative depths, ±0 (equal, as in a float comparison) and infinities."""
+    k = native.load_raster()
+    g = torch.Generator().manual_seed(n)
+    z = torch.randn(n, generator=g) * 3
+    z[: n // 3] = torch.round(z[: n // 3] * 4) / 4  # many exact ties
+    if n >= 7:
+        z[:5] = torch.tensor([-0.0, 0.0, float("inf"), -float("inf"), -0.0])
+    vis = torch.rand(n, generator=g) < 0.8
+    got = k.depth_order(z, vis)
+    assert torch.equal(got, k.sort_depth_order_reference(z, vis))
+    assert torch.equal(got, torch.nonzero(vis).flatten()[torch.argsort(z[vis], stable=True)])

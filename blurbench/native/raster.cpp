@@ -17,7 +17,7 @@
 //      culled unless near < z < far, every value finite, det = ac - b² > 0 and the 3σ box (3 sqrt(λ_max))
 //      touches [-0.5, W-0.5] x [-0.5, H-0.5];  radii = ceil(3 sqrt(λ_max));  conic = (c, -b, a)/det;
 //      reach = sqrt(2 ln(σ/ALPHA_MIN) λ_max)·1.001 + 1e-3 (px beyond which α < 1/255; -inf when σ < 1/255);
-//      order = the visible Gaussians sorted by z ascending (stable).
+//      order = the visible Gaussians sorted by z ascending (stable; a radix sort, depth_order).
 //    Backward: from ∂L/∂(u, v), ∂L/∂z and ∂L/∂conic of the visible Gaussians to ∂L/∂means, ∂L/∂quats (through
 //    the normalisation), ∂L/∂scales and ∂L/∂T_cw (rows 0-2; the pose gradient, summed over the Gaussians).
 //    The forward is recomputed in float32 exactly as above (so the conic's derivative uses the very det the
@@ -87,6 +87,7 @@
 #include <cfloat>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <limits>
 #include <string>
 #include <vector>
@@ -343,6 +344,7 @@ struct BwdState {
 // first and last tile column of its span at [2 + 2 ii], [3 + 2 ii] (NO_SPAN: none).
 constexpr int SPAN_REC = 2 + 2 * TILE;
 constexpr uint8_t NO_SPAN = 255;
+constexpr int64_t FWD_BLOCK = 256;  // list entries gathered at a time by the compositing forward
 
 // The tile loops, once per instruction set (the same source, raster_tiles.inc, in three namespaces; chosen at
 // run time by tile_isa(), overridable with set_tile_isa for tests and benchmarks). BB_ISA: 0 = the compiler's
@@ -401,14 +403,14 @@ std::vector<std::string> supported_tile_isas() {
   return out;
 }
 
-void forward_tile(const Rec* buf, int64_t n, int64_t ti0, int64_t ti1, int64_t tj0, int64_t tj1, FwdState& S,
-                  uint8_t* rows) {
+int64_t forward_tile(const Rec* buf, int64_t n, int64_t kbase, int64_t ti0, int64_t ti1, int64_t tj0, int64_t tj1,
+                     FwdState& S, uint8_t* rows, int64_t alive) {
 #ifdef BB_HAVE_X86_ISAS
   const int isa = tile_isa();
-  if (isa == 2) return isa_avx512::forward_tile(buf, n, ti0, ti1, tj0, tj1, S, rows);
-  if (isa == 1) return isa_avx2::forward_tile(buf, n, ti0, ti1, tj0, tj1, S, rows);
+  if (isa == 2) return isa_avx512::forward_tile(buf, n, kbase, ti0, ti1, tj0, tj1, S, rows, alive);
+  if (isa == 1) return isa_avx2::forward_tile(buf, n, kbase, ti0, ti1, tj0, tj1, S, rows, alive);
 #endif
-  isa_base::forward_tile(buf, n, ti0, ti1, tj0, tj1, S, rows);
+  return isa_base::forward_tile(buf, n, kbase, ti0, ti1, tj0, tj1, S, rows, alive);
 }
 
 void backward_tile(const Rec* buf, int32_t maxlast, int64_t ti0, int64_t ti1, int64_t tj0, int64_t tj1,
@@ -426,6 +428,56 @@ void backward_tile(const Rec* buf, int32_t maxlast, int64_t ti0, int64_t ti1, in
 // ------------------------------------------------------------------------------------------------------------
 // projection, forward and backward
 // ------------------------------------------------------------------------------------------------------------
+
+// The visible Gaussians sorted by depth, ascending, ties by index (torch.argsort(stable=True)): an LSD radix sort
+// of (key(z) << 32 | g), 8 bits per pass over the key only (passes where every key has the same byte are
+// skipped), starting from ascending g, so equal depths keep their index order. key maps the float's bits to an
+// unsigned integer with the same order (sign flipped for z >= 0, all bits for z < 0; -0 counts as +0, as in a
+// float comparison). Visible depths are finite (culling), so no NaN reaches it. Tested against a stable
+// comparison sort (sort_depth_order_reference) on ties, signs and zeros.
+torch::Tensor depth_order(const float* z, const bool* vis, int64_t N) {
+  std::vector<uint64_t> a, b;
+  a.reserve(static_cast<size_t>(N));
+  for (int64_t g = 0; g < N; ++g) {
+    if (!vis[g]) continue;
+    const float zg = z[g] == 0.0f ? 0.0f : z[g];
+    uint32_t bits;
+    std::memcpy(&bits, &zg, sizeof bits);
+    const uint32_t key = (bits & 0x80000000u) ? ~bits : (bits | 0x80000000u);
+    a.push_back((static_cast<uint64_t>(key) << 32) | static_cast<uint64_t>(g));
+  }
+  const size_t M = a.size();
+  b.resize(M);
+  for (int shift = 32; shift < 64; shift += 8) {
+    size_t count[257] = {0};
+    for (size_t k = 0; k < M; ++k) ++count[((a[k] >> shift) & 0xFF) + 1];
+    if (M == 0 || count[((a[0] >> shift) & 0xFF) + 1] == M) continue;  // one byte value: the pass is the identity
+    for (int q = 0; q < 256; ++q) count[q + 1] += count[q];
+    for (size_t k = 0; k < M; ++k) b[count[(a[k] >> shift) & 0xFF]++] = a[k];
+    a.swap(b);
+  }
+  auto order = torch::empty({static_cast<int64_t>(M)}, torch::kInt64);
+  int64_t* o = order.data_ptr<int64_t>();
+  for (size_t k = 0; k < M; ++k) o[k] = static_cast<int64_t>(a[k] & 0xFFFFFFFFu);
+  return order;
+}
+
+// The comparison-sort statement of depth_order (std::stable_sort on z), for the tests.
+torch::Tensor sort_depth_order_reference(torch::Tensor depths, torch::Tensor visible) {
+  const int64_t N = depths.size(0);
+  check(depths, "depths", N, 0);
+  TORCH_CHECK(visible.scalar_type() == torch::kBool && visible.is_contiguous() && visible.numel() == N,
+              "visible must be a contiguous bool [N]");
+  const float* z = depths.data_ptr<float>();
+  const bool* vis = visible.data_ptr<bool>();
+  std::vector<int64_t> idx;
+  for (int64_t g = 0; g < N; ++g)
+    if (vis[g]) idx.push_back(g);
+  std::stable_sort(idx.begin(), idx.end(), [z](int64_t p, int64_t q) { return z[p] < z[q]; });
+  auto order = torch::empty({static_cast<int64_t>(idx.size())}, torch::kInt64);
+  std::copy(idx.begin(), idx.end(), order.data_ptr<int64_t>());
+  return order;
+}
 
 std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
                                            torch::Tensor opac, torch::Tensor T_cw, torch::Tensor K, int64_t W,
@@ -482,15 +534,7 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
     const float reach2 = std::max(2.0f * std::log(std::max(op[g] / ALPHA_MIN, 1e-30f)), 0.0f) * lam;
     o_reach[g] = op[g] >= ALPHA_MIN ? std::sqrt(reach2) * 1.001f + 1e-3f : -INFINITY;
   }
-  // depth order of the visible Gaussians (stable, as torch.argsort(stable=True))
-  std::vector<int64_t> vis;
-  vis.reserve(static_cast<size_t>(N));
-  for (int64_t g = 0; g < N; ++g)
-    if (o_vis[g]) vis.push_back(g);
-  std::stable_sort(vis.begin(), vis.end(), [o_z](int64_t a, int64_t b) { return o_z[a] < o_z[b]; });
-  auto order = torch::empty({static_cast<int64_t>(vis.size())}, torch::kInt64);
-  std::copy(vis.begin(), vis.end(), order.data_ptr<int64_t>());
-  return {means2d, depths, conic, radii, visible, reach, order};
+  return {means2d, depths, conic, radii, visible, reach, depth_order(o_z, o_vis, N)};
 }
 
 std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
@@ -749,11 +793,17 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
     for (int64_t t = 0; t < ntiles; ++t) {
       const int64_t n = off[t + 1] - off[t];
       if (n == 0) continue;
-      gather(idp + off[t], n, m2, cn, op, col, zz, thr, sp, full, buf);
       const int64_t ty = t / ntx, tx = t % ntx;
       const int64_t ti0 = ty * TILE, tj0 = tx * TILE;
       const int64_t ti1 = std::min((ty + 1) * TILE, H) - 1, tj1 = std::min((tx + 1) * TILE, W) - 1;
-      forward_tile(buf.data(), n, ti0, ti1, tj0, tj1, S, rowp + off[t] * SPAN_REC);
+      // the list in blocks, each gathered only once the tile is still alive after the ones before: in dense
+      // views most of a long list lies behind pixels that have already terminated
+      int64_t alive = (ti1 - ti0 + 1) * (tj1 - tj0 + 1);
+      for (int64_t k0 = 0; k0 < n && alive > 0; k0 += FWD_BLOCK) {
+        const int64_t nb = std::min(FWD_BLOCK, n - k0);
+        gather(idp + off[t] + k0, nb, m2, cn, op, col, zz, thr, sp, full, buf);
+        alive = forward_tile(buf.data(), nb, k0, ti0, ti1, tj0, tj1, S, rowp + (off[t] + k0) * SPAN_REC, alive);
+      }
       for (int64_t i = ti0; i <= ti1; ++i) {
         for (int64_t j = tj0; j <= tj1; ++j) {
           const int64_t l = (i - ti0) * RS + (j - tj0), p = i * W + j;
@@ -913,6 +963,17 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
       },
       "choose the tile loops' instruction set: auto (the best supported), baseline, avx2 or avx512",
       py::arg("name"));
+  m.def("depth_order", [](torch::Tensor depths, torch::Tensor visible) {
+        const int64_t N = depths.size(0);
+        check(depths, "depths", N, 0);
+        TORCH_CHECK(visible.scalar_type() == torch::kBool && visible.is_contiguous() && visible.numel() == N,
+                    "visible must be a contiguous bool [N]");
+        return depth_order(depths.data_ptr<float>(), visible.data_ptr<bool>(), N);
+      }, "visible Gaussians by depth, stable (the radix sort project_forward uses)", py::arg("depths"),
+      py::arg("visible"));
+  m.def("sort_depth_order_reference", &sort_depth_order_reference,
+        "visible Gaussians by depth, stable (std::stable_sort; the tests' statement)", py::arg("depths"),
+        py::arg("visible"));
   m.def("project_forward", &project_forward, "Gaussian projection, forward (see raster.cpp)", py::arg("means"),
         py::arg("quats"), py::arg("scales"), py::arg("opac"), py::arg("T_cw"), py::arg("K"), py::arg("width"),
         py::arg("height"), py::arg("near"), py::arg("far"), py::arg("nthreads") = 0);

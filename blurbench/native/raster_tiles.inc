@@ -83,17 +83,20 @@ BB_INLINE v8f vexp(v8f x) {
   return nan ? x : out;
 }
 
-// Front-to-back compositing of one tile (n depth-sorted Gaussians), Gaussian-outer, pixel-inner; records the
-// row spans of every Gaussian it visits in rows (the backward visits no other).
-void forward_tile(const Rec* buf, int64_t n, int64_t ti0, int64_t ti1, int64_t tj0, int64_t tj1, FwdState& S,
-                  uint8_t* rows) {
-  const int64_t nrows = ti1 - ti0 + 1, tw = tj1 - tj0 + 1;
-  for (int64_t q = 0; q < TS; ++q) {
-    S.T[q] = 1.0f;
-    S.c0[q] = S.c1[q] = S.c2[q] = S.d[q] = 0.0f;
-    S.last[q] = 0;
+// Front-to-back compositing of entries kbase .. kbase + n - 1 of one tile's depth-sorted list (buf[0] is entry
+// kbase), Gaussian-outer, pixel-inner, with S the tile's state after the entries before kbase (kbase = 0: S is
+// initialised here) and alive the number of its pixels whose T is still >= T_MIN; returns that number after
+// these entries (0: the tile is done). Records the row spans of every entry it visits in rows (rows[0] is entry
+// kbase's record; the backward visits no other entries).
+int64_t forward_tile(const Rec* buf, int64_t n, int64_t kbase, int64_t ti0, int64_t ti1, int64_t tj0, int64_t tj1,
+                     FwdState& S, uint8_t* rows, int64_t alive) {
+  if (kbase == 0) {
+    for (int64_t q = 0; q < TS; ++q) {
+      S.T[q] = 1.0f;
+      S.c0[q] = S.c1[q] = S.c2[q] = S.d[q] = 0.0f;
+      S.last[q] = 0;
+    }
   }
-  int64_t alive = nrows * tw;
   for (int64_t k = 0; k < n && alive > 0; ++k) {
     const Rec& r = buf[k];
     uint8_t* span = rows + k * SPAN_REC;
@@ -103,7 +106,7 @@ void forward_tile(const Rec* buf, int64_t n, int64_t ti0, int64_t ti1, int64_t t
     span[0] = static_cast<uint8_t>(i0 - ti0);
     span[1] = static_cast<uint8_t>(i1 - ti0);
     span += 2;
-    const v8i kk = v8i{} + static_cast<int32_t>(k + 1);
+    const v8i kk = v8i{} + static_cast<int32_t>(kbase + k + 1);  // n_contrib: one past the list position
     v8i died_all{};  // lanes whose transmittance fell below T_MIN at this Gaussian (-1 each)
     for (int64_t i = i0; i <= i1; ++i) {
       int64_t j0, j1;
@@ -139,6 +142,7 @@ void forward_tile(const Rec* buf, int64_t n, int64_t ti0, int64_t ti1, int64_t t
     }
     for (int q = 0; q < VW; ++q) alive += died_all[q];  // died lanes are -1
   }
+  return alive;
 }
 
 BB_INLINE double hsum(v8f v) {
