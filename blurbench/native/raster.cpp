@@ -345,6 +345,7 @@ struct BwdState {
 constexpr int SPAN_REC = 2 + 2 * TILE;
 constexpr uint8_t NO_SPAN = 255;
 constexpr int64_t FWD_BLOCK = 256;  // list entries gathered at a time by the compositing forward
+constexpr int64_t BIN_PREFETCH = 16;  // Gaussians ahead whose data the binning loop prefetches
 
 // The tile loops, once per instruction set (the same source, raster_tiles.inc, in three namespaces; chosen at
 // run time by tile_isa(), overridable with set_tile_isa for tests and benchmarks). BB_ISA: 0 = the compiler's
@@ -578,6 +579,10 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
 #pragma omp for schedule(static)
     for (int64_t g = 0; g < N; ++g) {
       if (!vis[g]) continue;
+      // no upstream gradient (e.g. hidden behind opaque surfaces): every output term is 0 x finite = 0
+      if (g2[2 * g] == 0.0f && g2[2 * g + 1] == 0.0f && gz_[g] == 0.0f && gc_[3 * g] == 0.0f &&
+          gc_[3 * g + 1] == 0.0f && gc_[3 * g + 2] == 0.0f)
+        continue;
       Proj P;
       project_one(cam, mu + 3 * g, qq + 4 * g, ss + 3 * g, P);
       const double a = P.a, b = P.b, c = P.c;
@@ -702,10 +707,13 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
   float* thr = thr_t.data_ptr<float>();
   double* sp = span_t.data_ptr<double>();
   int32_t* full = full_t.data_ptr<int32_t>();
+  // the Gaussians in the order, marked, then visited in index order (sequential memory, not depth order)
+  std::vector<uint8_t> listed(static_cast<size_t>(N), 0);
+  for (int64_t k = 0; k < M; ++k) listed[ord[k]] = 1;
   int64_t bad_opacity = 0;
 #pragma omp parallel for schedule(static) num_threads(nth) reduction(+ : bad_opacity)
-  for (int64_t k = 0; k < M; ++k) {
-    const int64_t g = ord[k];
+  for (int64_t g = 0; g < N; ++g) {
+    if (!listed[g]) continue;
     bad_opacity += op[g] > 1.0f ? 1 : 0;  // σ(o) <= 1 keeps the threshold >= -5.56 (see vexp)
     thr[g] = skip_threshold(op[g]);
     double* s = sp + 5 * g;
@@ -713,30 +721,47 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
   }
 
   TORCH_CHECK(bad_opacity == 0, "opac must hold opacities σ(o) in [0, 1]; ", bad_opacity, " exceed 1");
-  // binning, in compositing order (so every tile list stays depth sorted): each thread bins a contiguous
-  // slice of the order into its own lists, which are then concatenated per tile in slice order
-  std::vector<std::vector<std::vector<int32_t>>> lists(static_cast<size_t>(nth),
-                                                       std::vector<std::vector<int32_t>>(static_cast<size_t>(ntiles)));
+  // binning, in compositing order (so every tile list stays depth sorted), in two passes: each thread tests a
+  // contiguous slice of the order against the tiles, recording its hits (tile, Gaussian) in slice order and
+  // counting them per tile; the per-tile counts then place every thread's hits after those of the threads
+  // before it (slice order), and the second pass writes them there
+  std::vector<std::vector<int32_t>> hits(static_cast<size_t>(nth));  // per thread: tile, g, tile, g, ...
+  std::vector<int64_t> counts(static_cast<size_t>(nth) * static_cast<size_t>(ntiles) + 1, 0);
+  auto offsets = torch::empty({ntiles + 1}, torch::kInt64);
+  int64_t* off = offsets.data_ptr<int64_t>();
+  torch::Tensor ids;
 #pragma omp parallel num_threads(nth)
   {
     const int tid = omp_get_thread_num(), nt = omp_get_num_threads();
-    std::vector<std::vector<int32_t>>& mine = lists[static_cast<size_t>(tid)];
+    std::vector<int32_t>& mine = hits[static_cast<size_t>(tid)];
+    int64_t* cnt = counts.data() + static_cast<size_t>(tid) * static_cast<size_t>(ntiles);
+    mine.reserve(static_cast<size_t>(4 * (M / nt + 1)));
     const int64_t k0 = M * tid / nt, k1 = M * (tid + 1) / nt;
     for (int64_t k = k0; k < k1; ++k) {
+      if (k + BIN_PREFETCH < k1) {  // depth order visits the arrays at random: fetch ahead
+        const int64_t gp = ord[k + BIN_PREFETCH];
+        __builtin_prefetch(m2 + 2 * gp);
+        __builtin_prefetch(rc + gp);
+        __builtin_prefetch(full + gp);
+        __builtin_prefetch(sp + 5 * gp + 3);
+      }
       const int64_t g = ord[k];
       const float r = rc[g];
       if (!(r >= 0.0f) || ntiles == 0) continue;
       const float gu = m2[2 * g], gv = m2[2 * g + 1];
-      // candidate tiles (a superset), in double so huge or far-off values cannot overflow an int
+      // candidate tiles, in double so huge or far-off values cannot overflow an int: a superset of the tiles
+      // the tests below accept, which need x0 <= u + e and x1m >= u - e (e = min(reach, ex), up to float
+      // rounding) with x0 = 16 tx, x1m <= 16 tx + 15; so tx lies in [floor((u - e - 1)/16), floor((u + e + 1)/16)]
+      // (1 px of slack for the rounding), the same for rows
       double exr = r, eyr = r;
       if (!full[g]) {
         exr = std::min(exr, sp[5 * g + 3]);
         eyr = std::min(eyr, sp[5 * g + 4]);
       }
-      const double xlo = std::max(0.0, std::floor((double(gu) - exr) / TILE) - 1);
-      const double xhi = std::min(double(ntx - 1), std::floor((double(gu) + exr) / TILE) + 1);
-      const double ylo = std::max(0.0, std::floor((double(gv) - eyr) / TILE) - 1);
-      const double yhi = std::min(double(nty - 1), std::floor((double(gv) + eyr) / TILE) + 1);
+      const double xlo = std::max(0.0, std::floor((double(gu) - exr - 1.0) / TILE));
+      const double xhi = std::min(double(ntx - 1), std::floor((double(gu) + exr + 1.0) / TILE));
+      const double ylo = std::max(0.0, std::floor((double(gv) - eyr - 1.0) / TILE));
+      const double yhi = std::min(double(nty - 1), std::floor((double(gv) + eyr + 1.0) / TILE));
       if (!(xlo <= xhi && ylo <= yhi)) continue;
       const float r2 = r * r;
       for (int64_t ty = int64_t(ylo); ty <= int64_t(yhi); ++ty) {
@@ -747,30 +772,37 @@ std::vector<torch::Tensor> raster_forward(torch::Tensor means2d, torch::Tensor c
           const float x0 = float(tx * TILE), x1m = float(std::min((tx + 1) * TILE, W) - 1);
           if (!full[g] && (double(gu) + sp[5 * g + 3] < x0 || double(gu) - sp[5 * g + 3] > x1m)) continue;
           const float ddx = std::max(x0 - gu, 0.0f) + std::max(gu - x1m, 0.0f);
-          if (ddx * ddx + ddy * ddy <= r2) mine[ty * ntx + tx].push_back(static_cast<int32_t>(g));
+          if (ddx * ddx + ddy * ddy <= r2) {
+            const int64_t t = ty * ntx + tx;
+            mine.push_back(static_cast<int32_t>(t));
+            mine.push_back(static_cast<int32_t>(g));
+            ++cnt[t];
+          }
         }
       }
     }
-  }
-  auto offsets = torch::empty({ntiles + 1}, torch::kInt64);
-  int64_t* off = offsets.data_ptr<int64_t>();
-  off[0] = 0;
-  for (int64_t t = 0; t < ntiles; ++t) {
-    int64_t n = 0;
-    for (int q = 0; q < nth; ++q) n += static_cast<int64_t>(lists[q][t].size());
-    off[t + 1] = off[t] + n;
-  }
-  auto ids = torch::empty({off[ntiles]}, torch::kInt32);
-  int32_t* idp = ids.data_ptr<int32_t>();
-#pragma omp parallel for schedule(static) num_threads(nth)
-  for (int64_t t = 0; t < ntiles; ++t) {
-    int32_t* dst = idp + off[t];
-    for (int q = 0; q < nth; ++q) {
-      std::vector<int32_t>& src = lists[q][t];
-      dst = std::copy(src.begin(), src.end(), dst);
-      std::vector<int32_t>().swap(src);
+#pragma omp barrier
+#pragma omp single
+    {
+      // tile offsets, and each thread's start inside every tile (its count becomes its write position)
+      off[0] = 0;
+      for (int64_t t = 0; t < ntiles; ++t) {
+        int64_t pos = off[t];
+        for (int q = 0; q < nt; ++q) {
+          int64_t& c = counts[static_cast<size_t>(q) * static_cast<size_t>(ntiles) + t];
+          const int64_t n = c;
+          c = pos;
+          pos += n;
+        }
+        off[t + 1] = pos;
+      }
+      ids = torch::empty({off[ntiles]}, torch::kInt32);
     }
+    int32_t* idp_w = ids.data_ptr<int32_t>();
+    for (size_t h = 0; h < mine.size(); h += 2) idp_w[cnt[mine[h]]++] = mine[h + 1];
+    std::vector<int32_t>().swap(mine);
   }
+  int32_t* idp = ids.data_ptr<int32_t>();
 
   const int64_t P = W * H;
   auto rgb = torch::zeros({P, 3}, torch::kFloat32);
