@@ -74,9 +74,9 @@
 //      ∂L/∂σ_i = ∂L/∂raw G_i,   ∂L/∂power = ∂L/∂raw raw_i,
 //      ∂power/∂A = -½ dx²,  ∂power/∂B = -dx dy,  ∂power/∂C = -½ dy²,
 //      ∂power/∂u = A dx + B dy,  ∂power/∂v = B dx + C dy   (d = x - u).
-// OpenMP: the projection over Gaussians; binning over contiguous slices of the depth order (per-thread lists,
-// concatenated per tile in slice order, so the lists stay depth sorted); compositing over tiles (each tile
-// owns its pixels); the compositing
+// OpenMP: the projection over Gaussians; binning over contiguous slices of the depth order (each thread records
+// its hits and counts them per tile; the counts place every thread's hits after those of the threads before
+// it, so the lists stay depth sorted); compositing over tiles (each tile owns its pixels); the compositing
 // backward sums each Gaussian's gradient over a tile's pixels, then into one double accumulator array per
 // thread, summed per Gaussian at the end (no atomics, no races). `nthreads` (0: OpenMP's default) lets the
 // caller pass torch.get_num_threads().
