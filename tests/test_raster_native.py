@@ -341,3 +341,18 @@ def test_depth_order_radix_sort_equals_stable_sorts(n):
     got = k.depth_order(z, vis)
     assert torch.equal(got, k.sort_depth_order_reference(z, vis))
     assert torch.equal(got, torch.nonzero(vis).flatten()[torch.argsort(z[vis], stable=True)])
+
+
+def test_bench_rows_name_backend_size_and_instruction_set():
+    """The benchmark's row format (not its timings): one row per back-end x size x n, with the native rows'
+    tile instruction set, and a mapping measurement whose loss goes down."""
+    from blurbench.raster.bench import bench_mapping, bench_raster
+
+    rows = bench_raster(sizes=((48, 32),), ns=(300,), backends=["native", "reference"], repeats=1, isolate=False)
+    assert [(r["backend"], r["width"], r["height"], r["n"]) for r in rows] == [("native", 48, 32, 300),
+                                                                               ("reference", 48, 32, 300)]
+    assert all(r["fwd_bwd_ms"] > 0 and r["peak_rss_mb"] > 0 for r in rows)
+    assert rows[0]["tile_isa"] == native.load_raster().tile_isa() and "tile_isa" not in rows[1]
+    m = bench_mapping(width=48, height=32, n=300, iterations=5)
+    assert m["backend"] == "native" and m["tile_isa"] == rows[0]["tile_isa"] and m["iterations_per_s"] > 0
+    assert m["loss_last"] < m["loss_first"]

@@ -88,7 +88,15 @@ def _time_config(backend: str, width: int, height: int, n: int, repeats: int) ->
                peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
     if dev.type == "cuda":
         row["peak_gpu_mb"] = torch.cuda.max_memory_allocated(dev) / 2 ** 20
+    if backend.startswith("native"):
+        row["tile_isa"] = _native_isa()  # baseline / avx2 / avx512 (BLURBENCH_RASTER_ISA overrides)
     return row
+
+
+def _native_isa() -> str:
+    from ..native import load_raster
+
+    return load_raster().tile_isa()
 
 
 def _child(args, q):
@@ -142,7 +150,7 @@ def bench_mapping(width: int = 320, height: int = 240, n: int = 20000, iteration
     perturbed copy of the scene. Target on the 2-core reference machine: ≥ 15 iterations/s at 320x240 with
     N = 20k. ``backend``: a name for :func:`~blurbench.raster.rasterize` or ``"native:torch"``.
 
-    Besides ``iterations_per_s`` the result holds ``phase_ms``: the median wall time per iteration of each phase
+    Besides ``iterations_per_s`` the result holds ``tile_isa`` (for the native back-end) and ``phase_ms``: the median wall time per iteration of each phase
     (``render`` forward, ``loss`` forward incl. SSIM, ``backward``, ``adam``), measured in the same run.
     """
     from ..evaluation.images import ssim_torch
@@ -189,4 +197,5 @@ def bench_mapping(width: int = 320, height: int = 240, n: int = 20000, iteration
     return {"bench": "mapping", "backend": name, "width": width, "height": height, "n": n,
             "iterations": iterations, "iterations_per_s": round(iterations / dt, 2), "loss_first": round(first, 5),
             "loss_last": round(last, 5), "target_iterations_per_s": 15.0, "threads": torch.get_num_threads(),
-            "phase_ms": {k: round(statistics.median(v), 2) for k, v in phases.items()}}
+            "phase_ms": {k: round(statistics.median(v), 2) for k, v in phases.items()},
+            **({"tile_isa": _native_isa()} if name.startswith("native") else {})}

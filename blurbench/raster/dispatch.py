@@ -53,7 +53,8 @@ def _native_status() -> tuple[bool, str]:
     from .native import rasterize_native
 
     BACKENDS["native"] = rasterize_native
-    return True, "native C++ projection and compositing (CPU float32; other dtypes/devices use the reference)"
+    return True, (f"native C++ projection and compositing, tile loops for {load_raster().tile_isa()} (CPU float32; "
+                  "other dtypes/devices use the reference)")
 
 
 def capabilities() -> dict[str, tuple[bool, str]]:
