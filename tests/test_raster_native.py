@@ -310,7 +310,7 @@ def test_tile_instruction_set_choice_and_errors(monkeypatch):
         k.set_tile_isa("sse9")
     assert k.tile_isa() == ISAS[-1]  # a refused name changes nothing
     if "avx512" not in ISAS:
-        with pytest.raises(RuntimeError, match="not supported by this CPU"):
+        with pytest.raises(RuntimeError, match="'avx512' is not available here"):
             k.set_tile_isa("avx512")
     native.load_raster.cache_clear()
     try:

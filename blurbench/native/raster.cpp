@@ -91,7 +91,7 @@
 #include <limits>
 #include <string>
 #include <vector>
-#if defined(__x86_64__) && defined(__GNUC__)
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
 #include <immintrin.h>
 #elif defined(__SSE2__)
 #include <emmintrin.h>
@@ -357,7 +357,8 @@ namespace isa_base {
 #undef BB_ISA
 }  // namespace isa_base
 
-#if defined(__x86_64__) && defined(__GNUC__)
+// GCC only: `#pragma GCC target` regions are a GCC feature (clang builds get the baseline loops alone)
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
 #define BB_HAVE_X86_ISAS 1
 #pragma GCC push_options
 #pragma GCC target("avx2,fma")
@@ -986,8 +987,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         const int best = best_tile_isa();
         for (int q = 0; q <= 2; ++q) {
           if (name != ISA_NAMES[q]) continue;
-          TORCH_CHECK(q <= best, "tile instruction set '", name, "' is not supported by this CPU (best: ",
-                      ISA_NAMES[best], ")");
+          TORCH_CHECK(q <= best, "tile instruction set '", name, "' is not available here (this CPU and build ",
+                      "support up to '", ISA_NAMES[best], "')");
           g_tile_isa = q;
           return;
         }

@@ -77,9 +77,10 @@ class SlamConfig:
     global_every: int = _f(20, "global adjustment (pose graph + map over all keyframes) every this many keyframes "
                                "(0: only at loops and the end)")
     global_iterations: int = _f(60, "mapping iterations of each global adjustment")
-    final_iterations: int = _f(120, "final refinement pass: mapping iterations over all keyframes (measured on "
-                                    "the demo: 120 instead of 200 cost 0.01 dB of keyframe PSNR and 0.004 SSIM "
-                                    "for 9 % more frames/s)")
+    final_iterations: int = _f(200, "final refinement pass: mapping iterations over all keyframes (measured on "
+                                    "the demo: 120 instead cost 0.01 dB of keyframe PSNR with blur handling but "
+                                    "0.95 dB with --blur-handling off, whose blurry map needs longer, for 9 % "
+                                    "more frames/s)")
     loop_closure: bool = _f(True, "detect and close loops (descriptor + geometric verification + pose graph)")
     depth_prior: str | None = _f(None, "ONNX monocular depth network for sequences without depth (metric depth, "
                                        "metres; see blurbench.slam.depth_prior)")
