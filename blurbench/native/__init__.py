@@ -23,7 +23,8 @@ SOURCES = ("splat.cpp",)
 KERNEL_VERSION = 2  # bump when a kernel's signature changes
 RASTER_SOURCES = ("raster.cpp", "raster_tiles.inc")  # the .inc is #included by raster.cpp (digest only)
 RASTER_KERNEL_VERSION = 2  # bump when raster.cpp's signature changes
-RASTER_CFLAGS = ("-O3", "-fopenmp", "-ffp-contract=off")  # no FMA contraction: the same rounding as torch
+# no FMA contraction: the same rounding as torch (only the tile loops fuse, explicitly: raster_tiles.inc)
+RASTER_CFLAGS = ("-O3", "-fopenmp", "-ffp-contract=off")
 
 
 def _torch_tag() -> str:

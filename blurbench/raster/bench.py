@@ -150,8 +150,9 @@ def bench_mapping(width: int = 320, height: int = 240, n: int = 20000, iteration
     perturbed copy of the scene. Target on the 2-core reference machine: ≥ 15 iterations/s at 320x240 with
     N = 20k. ``backend``: a name for :func:`~blurbench.raster.rasterize` or ``"native:torch"``.
 
-    Besides ``iterations_per_s`` the result holds ``tile_isa`` (for the native back-end) and ``phase_ms``: the median wall time per iteration of each phase
-    (``render`` forward, ``loss`` forward incl. SSIM, ``backward``, ``adam``), measured in the same run.
+    Besides ``iterations_per_s`` the result holds ``tile_isa`` (for the native back-end) and ``phase_ms``: the
+    median wall time per iteration of each phase (``render`` forward, ``loss`` forward incl. SSIM, ``backward``,
+    ``adam``), measured in the same run.
     """
     from ..evaluation.images import ssim_torch
     from .dispatch import resolve_backend
