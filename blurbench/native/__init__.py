@@ -100,7 +100,8 @@ def load_raster() -> Any | None:
     and the best one the CPU supports runs; ``BLURBENCH_RASTER_ISA=baseline|avx2|avx512|auto`` overrides that
     (an unsupported or unknown name raises ``ValueError``). ``mod.tile_isa()`` says which one runs."""
     name = _raster_name()
-    mod = _build(name, RASTER_SOURCES[:1], build_dir() / "raster" / name, "native raster kernel", RASTER_CFLAGS)
+    compiled = tuple(s for s in RASTER_SOURCES if s.endswith(".cpp"))  # the .inc is #included, not compiled
+    mod = _build(name, compiled, build_dir() / "raster" / name, "native raster kernel", RASTER_CFLAGS)
     isa = os.environ.get("BLURBENCH_RASTER_ISA")
     if mod is not None and isa:
         try:

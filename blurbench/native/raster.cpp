@@ -464,12 +464,18 @@ torch::Tensor depth_order(const float* z, const bool* vis, int64_t N) {
   return order;
 }
 
-// The comparison-sort statement of depth_order (std::stable_sort on z), for the tests.
-torch::Tensor sort_depth_order_reference(torch::Tensor depths, torch::Tensor visible) {
+// Checks the depth_order arguments given from Python (depths [N] float32, visible [N] bool); returns N.
+int64_t check_depths_visible(const torch::Tensor& depths, const torch::Tensor& visible) {
   const int64_t N = depths.size(0);
   check(depths, "depths", N, 0);
   TORCH_CHECK(visible.scalar_type() == torch::kBool && visible.is_contiguous() && visible.numel() == N,
               "visible must be a contiguous bool [N]");
+  return N;
+}
+
+// The comparison-sort statement of depth_order (std::stable_sort on z), for the tests.
+torch::Tensor sort_depth_order_reference(torch::Tensor depths, torch::Tensor visible) {
+  const int64_t N = check_depths_visible(depths, visible);
   const float* z = depths.data_ptr<float>();
   const bool* vis = visible.data_ptr<bool>();
   std::vector<int64_t> idx;
@@ -997,10 +1003,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
       "choose the tile loops' instruction set: auto (the best supported), baseline, avx2 or avx512",
       py::arg("name"));
   m.def("depth_order", [](torch::Tensor depths, torch::Tensor visible) {
-        const int64_t N = depths.size(0);
-        check(depths, "depths", N, 0);
-        TORCH_CHECK(visible.scalar_type() == torch::kBool && visible.is_contiguous() && visible.numel() == N,
-                    "visible must be a contiguous bool [N]");
+        const int64_t N = check_depths_visible(depths, visible);
         return depth_order(depths.data_ptr<float>(), visible.data_ptr<bool>(), N);
       }, "visible Gaussians by depth, stable (the radix sort project_forward uses)", py::arg("depths"),
       py::arg("visible"));
