@@ -26,6 +26,9 @@ import numpy as np
 if TYPE_CHECKING:
     import torch
 
+LUMA_WEIGHTS = (0.2126, 0.7152, 0.0722)
+"""Rec. 709 / sRGB luminance weights, applied to **linear** RGB."""
+
 
 @functools.cache
 def _colour_models():

@@ -237,7 +237,11 @@ def test_real_7scenes_blur_lowers_sharpness_and_grows_with_exposure(tmp_path):
         assert np.allclose(f.T_wc, seq.pose_at(r["timestamp_s"]), atol=1e-9)
         assert np.allclose(f.T_wc, gt_written.T_wc[k], atol=1e-12)
         assert f.T_wc_exposure_start is not None and f.has_sharp and f.has_depth
-        assert np.abs(f.depth_m() - seq[r["index"]].depth_m()).max() <= 0.5 / 5000 + 1e-4
+        # depth is integrated over the exposure (sensor.depth_integration): the real sensor's holes stay, the
+        # values move only where surfaces move during the exposure (edges)
+        d, real = f.depth_m(), seq[r["index"]].depth_m()
+        assert np.all(d[real == 0] == 0)
+        assert np.median(np.abs(d[real > 0] - real[real > 0])) < 0.005
 
 
 # ------------------------------------------------------------------------------------------------ behaviour
@@ -262,11 +266,11 @@ def test_resume_after_interruption(tmp_path, monkeypatch):
     real = pipeline._synthesize_frame
     calls = []
 
-    def flaky(seq_, source, cfg_, lens, K, fx, dt, i, out):
+    def flaky(seq_, ctx, cfg_, i, out):
         calls.append(i)
         if len(calls) == 3:
             raise KeyboardInterrupt
-        return real(seq_, source, cfg_, lens, K, fx, dt, i, out)
+        return real(seq_, ctx, cfg_, i, out)
 
     monkeypatch.setattr(pipeline, "_synthesize_frame", flaky)
     with pytest.raises(KeyboardInterrupt):
@@ -278,7 +282,7 @@ def test_resume_after_interruption(tmp_path, monkeypatch):
     calls.clear()
     monkeypatch.setattr(pipeline, "_synthesize_frame", real)
     counted = []
-    monkeypatch.setattr(pipeline, "_synthesize_frame", lambda *a: counted.append(a[7]) or real(*a))
+    monkeypatch.setattr(pipeline, "_synthesize_frame", lambda *a: counted.append(a[3]) or real(*a))
     synthesize(seq, cfg, tmp_path / "part", resume=True, progress=False)
     assert counted == [2, 3]
     for sub in ("rgb", "sharp", "depth"):
@@ -313,6 +317,19 @@ def test_bursts_schedule_mixes_sharp_and_blurry(tmp_path):
     for r, f in zip(fr, seq):
         same = np.array_equal(read_rgb(tmp_path / "o" / r["files"][0]), f.rgb())
         assert same == (r["exposure_fraction"] == 0)
+
+
+def test_bursts_phase_from_the_seed_and_exposure_between_bursts():
+    rng = np.random.default_rng(0)
+    cfg = SynthConfig(exposure=1.0, exposure_min=0.2, schedule="bursts", burst_every=10, burst_length=3, burst_phase=4)
+    fr = [pipeline.exposure_fraction(cfg, i, rng) for i in range(20)]
+    assert fr == [1.0 if (i - 4) % 10 < 3 else 0.2 for i in range(20)]
+    phases = {pipeline.burst_phase(SynthConfig(schedule="bursts", burst_phase=None, seed=s)) for s in range(12)}
+    assert len(phases) > 3 and all(0 <= p < 30 for p in phases)  # seeds place bursts differently
+    assert pipeline.burst_phase(SynthConfig(schedule="bursts", burst_phase=None, seed=5)) == \
+        pipeline.burst_phase(SynthConfig(schedule="bursts", burst_phase=None, seed=5))
+    with pytest.raises(ValueError, match="burst"):
+        SynthConfig(schedule="bursts", burst_every=4, burst_length=5)
 
 
 def test_refuses_to_write_into_input_and_defocus_without_depth(tmp_path):

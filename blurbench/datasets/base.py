@@ -144,6 +144,30 @@ def rgb_file_loader(path: Path) -> Callable[[], np.ndarray]:
     return lambda: read_rgb(path)
 
 
+DATA_KINDS = ("synthetic", "semi-synthetic", "real")
+"""What a sequence's images are: rendered (``synthetic``), real frames with synthesized blur (``semi-synthetic``), or
+camera footage (``real``). Leaderboards never rank one kind against another."""
+
+
+def data_kind(seq: "Sequence") -> str:
+    """:data:`DATA_KINDS` of ``seq``: the demo scene is synthetic; a folder written by ``blurbench synthesize`` is
+    synthetic when its input was the demo, else semi-synthetic; anything else is real."""
+    if seq.format == "demo":
+        return "synthetic"
+    if seq.root is not None:
+        man = Path(seq.root) / "manifest.json"
+        if man.is_file():
+            import json
+
+            try:
+                m = json.loads(man.read_text())
+            except (OSError, ValueError):
+                m = {}
+            if m.get("tool") == "blurbench synthesize":
+                return "synthetic" if (m.get("input") or {}).get("format") == "demo" else "semi-synthetic"
+    return "real"
+
+
 class Sequence:
     """An ordered, lazily loaded list of frames plus sequence-level metadata.
 
@@ -205,6 +229,14 @@ class Sequence:
             raise ValueError(f"sequence {self.name} has no ground-truth poses")
         out = interpolate_trajectory(traj.timestamps_s, traj.T_wc, np.atleast_1d(t_s))
         return out[0] if np.ndim(t_s) == 0 else out
+
+    def metering_luminance(self, i: int, step: int = 4) -> float:
+        """Mean linear luminance (Rec. 709) of frame ``i`` on a grid every ``step`` pixels: what a camera's
+        exposure meter reads (the synthesis's auto-exposure model uses it)."""
+        from ..color import LUMA_WEIGHTS
+
+        lin = np.asarray(self.frames[i].rgb_linear(), dtype=np.float64)[::step, ::step]
+        return float((lin @ np.asarray(LUMA_WEIGHTS)).mean())
 
     def subset(self, start: int = 0, stop: int | None = None, stride: int = 1) -> "Sequence":
         """Frames ``start:stop:stride`` (re-indexed from 0), sharing loaders and the dense trajectory."""

@@ -401,6 +401,7 @@ class DemoSequence(Sequence):
                                "trajectory": "TUM fr1_desk ground truth (CC BY 4.0)", "fps": cfg.fps,
                                "supersample": cfg.supersample})
         self._cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
+        self._meter: DemoRenderer | None = None
 
     def render_at(self, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(rgb_linear [H, W, 3] float32, depth_m [H, W] float32)`` for pose ``T_wc`` (last result cached)."""
@@ -409,6 +410,18 @@ class DemoSequence(Sequence):
             rgb, depth = self.renderer.render(T_wc)
             self._cache = (key, rgb, depth)
         return self._cache[1], self._cache[2]
+
+    def metering_luminance(self, i: int, step: int = 4) -> float:
+        """Mean linear luminance of frame ``i`` from a render ``step`` times smaller per axis (no supersampling):
+        the exposure meter's reading without rendering the full frame."""
+        from ..color import LUMA_WEIGHTS
+
+        k = self.frames[i].intrinsics
+        w, h = max(8, k.width // step), max(6, k.height // step)
+        if self._meter is None or self._meter.K.width != w:
+            self._meter = DemoRenderer(demo_intrinsics(w, h), 1, self.config.device)
+        rgb, _ = self._meter.render_torch(self.frames[i].T_wc, with_depth=False)
+        return float((rgb.double() @ torch.tensor(LUMA_WEIGHTS, dtype=torch.float64, device=rgb.device)).mean())
 
     def _rgb(self, T: np.ndarray) -> np.ndarray:
         return linear_to_srgb8(self.render_at(T)[0])

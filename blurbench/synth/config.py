@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from .sensor import SensorConfig
+
 
 def _f(default, help: str):
     return field(default=default, metadata={"help": help})
@@ -19,9 +21,13 @@ class SynthConfig:
                                         "its per-frame fraction relative to --exposure)")
     schedule: str = _f("constant", "exposure over the sequence: constant | random (uniform in "
                                    "[exposure_min, exposure] per frame) | bursts (sharp stretches with bursts of blur)")
-    exposure_min: float = _f(0.0, "schedule=random: smallest exposure fraction")
-    burst_every: int = _f(30, "schedule=bursts: a burst starts every this many frames")
-    burst_length: int = _f(10, "schedule=bursts: frames per burst (outside bursts the exposure is 0: sharp)")
+    exposure_min: float = _f(0.0, "schedule=random: smallest exposure fraction; schedule=bursts: the exposure "
+                                  "fraction outside bursts")
+    burst_every: int = _f(30, "schedule=bursts: a burst starts every this many input frames")
+    burst_length: int = _f(10, "schedule=bursts: input frames per burst (exposed for --exposure; outside bursts "
+                               "--exposure-min)")
+    burst_phase: int | None = _f(0, "schedule=bursts: the first burst starts at this input frame (modulo "
+                                    "burst_every); unset: drawn from the seed, so seeds place the bursts differently")
     defocus: bool = _f(False, "add thin-lens defocus from per-pixel depth (applied to every sub-frame)")
     focal_length_mm: float = _f(16.0, "defocus: lens focal length in millimetres")
     f_number: float = _f(1.4, "defocus: f-number N (aperture diameter = focal length / N)")
@@ -48,6 +54,9 @@ class SynthConfig:
     workers: int = _f(1, "worker processes, each taking runs of consecutive frames (outputs are identical for any "
                          "number; needs a sequence opened by name or path)")
     device: str = _f("cpu", "torch device for warping and rendering (cpu, cuda, cuda:0, ...)")
+    sensor: SensorConfig = field(default_factory=SensorConfig, metadata={
+        "help": "the camera and depth-sensor model (blurbench.synth.sensor): --sensor-preset none|kinect and one "
+                "option per effect"})
 
     def __post_init__(self):
         if self.subframes < 1:
@@ -58,6 +67,8 @@ class SynthConfig:
             raise ValueError(f"schedule must be constant, random or bursts, not {self.schedule!r}")
         if not 0 <= self.exposure_min <= max(self.exposure, 0):
             raise ValueError("exposure_min must lie in [0, exposure]")
+        if self.burst_every < 1 or not 0 <= self.burst_length <= self.burst_every:
+            raise ValueError("need burst_every >= 1 and 0 <= burst_length <= burst_every")
         for t in self.pair_types:
             if t not in ("motion", "defocus", "mixed"):
                 raise ValueError(f"pair type {t!r} is not motion, defocus or mixed")

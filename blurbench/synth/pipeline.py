@@ -40,7 +40,6 @@ import numpy as np
 
 from .. import __version__
 from ..camera import distort, has_distortion, undistort
-from ..color import linear_to_srgb8
 from ..config import config_to_dict, write_config
 from ..datasets.base import Sequence
 from ..datasets.tum import TumWriter, depth_to_png16
@@ -52,6 +51,8 @@ from .config import SynthConfig
 from .defocus import ThinLens, apply_defocus
 from .noise import jpeg_roundtrip, poisson_gaussian
 from .preview import write_preview
+from .sensor import (SensorConfig, apply_depth_sensor, auto_exposure_gains, encode_response, integrate_depth,
+                     luminance, vignetting_map)
 from .sources import Latent, make_source
 
 log = logging.getLogger(__name__)
@@ -92,8 +93,15 @@ def exposure_fraction(cfg: SynthConfig, i: int, rng: np.random.Generator) -> flo
         return cfg.exposure
     if cfg.schedule == "random":
         return float(rng.uniform(cfg.exposure_min, cfg.exposure))
-    # bursts: sharp stretches, then burst_length blurry frames every burst_every frames
-    return cfg.exposure if (i % max(cfg.burst_every, 1)) < cfg.burst_length else 0.0
+    # bursts: burst_length frames exposed for `exposure` every burst_every frames, `exposure_min` between them
+    return cfg.exposure if ((i - burst_phase(cfg)) % cfg.burst_every) < cfg.burst_length else cfg.exposure_min
+
+
+def burst_phase(cfg: SynthConfig) -> int:
+    """The input frame at which bursts start (modulo ``burst_every``): ``burst_phase``, or drawn from the seed."""
+    if cfg.burst_phase is not None:
+        return int(cfg.burst_phase) % cfg.burst_every
+    return int(np.random.default_rng([cfg.seed, 0x6275]).integers(cfg.burst_every))
 
 
 def subframe_times(t_mid: float, exposure_s: float, n: int) -> np.ndarray:
@@ -201,7 +209,7 @@ def synthesize(seq: Sequence, cfg: SynthConfig, out_dir: str | Path, resume: boo
         indices = indices[: cfg.max_frames]
     if not indices:
         raise ConfigError(f"no frames selected (start={cfg.start}, stride={cfg.stride}, {n_in} input frames)")
-    source, lens, K, fx, dt = _frame_context(seq, cfg)
+    ctx = _frame_context(seq, cfg, indices)
 
     done = _prepare_out(out, cfg, seq, resume)
     if done:
@@ -219,17 +227,17 @@ def synthesize(seq: Sequence, cfg: SynthConfig, out_dir: str | Path, resume: boo
 
     try:
         if cfg.workers > 1 and len(todo) > 1:
-            _run_workers(seq, cfg, out, todo, log_done, progress)
+            _run_workers(seq, cfg, out, todo, log_done, progress, ctx.gains)
         else:
             for i in progress_bar(todo, desc="synthesize", unit="frame", enabled=progress):
-                rec, writes = _synthesize_frame(seq, source, cfg, lens, K, fx, dt, i, out)
+                rec, writes = _synthesize_frame(seq, ctx, cfg, i, out)
                 _write_all(writes)
                 log_done(rec)
     finally:
         prog_f.close()
 
     recs = [records[i] for i in indices]
-    contents = _finalize(out, seq, cfg, recs, writer, source.kind)
+    contents = _finalize(out, seq, cfg, recs, writer, ctx.source.kind)
     if cfg.preview:
         sharp_files = [r["files"][0 if cfg.pairs else 1] for r in recs]
         blur_files = [r["files"][1 if cfg.pairs else 0] for r in recs]
@@ -240,14 +248,18 @@ def synthesize(seq: Sequence, cfg: SynthConfig, out_dir: str | Path, resume: boo
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "versions": _versions(),
         "input": seq.info(),
-        "source": source.kind,
+        "source": ctx.source.kind,
         "config": config_to_dict(cfg),
-        "frame_interval_s": dt,
+        "sensor": ctx.sensor.as_dict(),
+        "frame_interval_s": ctx.dt,
         "conventions": {"poses": "T_wc camera-to-world, OpenCV camera (x right, y down, z forward), metres",
                         "colour": "sRGB (IEC 61966-2-1) files; averaging in linear light",
                         "depth": "16-bit PNG, 5000 units per metre, 0 = invalid",
                         "exposure_window": "[t - E/2, t + E/2] centred on the frame timestamp t",
-                        "sharp": "latent image at mid-exposure, all in focus, noise-free",
+                        "sharp": "latent image at mid-exposure, all in focus, noise-free, through the same "
+                                 "vignetting, gain and response as the blurry frame",
+                        "depth_file": "exposure-integrated depth through the sensor model (see 'sensor')",
+                        "gain": "auto-exposure gain applied in linear light (1 without auto_exposure)",
                         "blur_path_px": "image-space path length of scene points during the exposure "
                                         "(grid every 8 px), pixels"},
         "contents": contents,
@@ -272,7 +284,24 @@ def _write_all(writes: list[tuple[Path, np.ndarray, int]]) -> None:
 _WORKER: dict[str, Any] = {}
 
 
-def _frame_context(seq: Sequence, cfg: SynthConfig):
+@dataclass
+class _Context:
+    """What every frame of a run needs: the sub-frame source, the lens (defocus), the intrinsics, the input frame
+    interval, the resolved sensor model, the per-frame gains (auto-exposure; keyed by input index) and the
+    vignetting map."""
+
+    source: Any
+    lens: ThinLens | None
+    K: np.ndarray
+    fx: float
+    dt: float
+    sensor: SensorConfig
+    gains: dict[int, float]
+    vignette: np.ndarray | None
+
+
+def _frame_context(seq: Sequence, cfg: SynthConfig, indices: list[int] | None = None,
+                   gains: dict[int, float] | None = None) -> _Context:
     source = make_source(seq, cfg.source, cfg.device, cfg.fill_holes, cfg.flow_preset)
     wants_defocus = cfg.defocus or (cfg.pairs and any(t in ("defocus", "mixed") for t in cfg.pair_types))
     if wants_defocus and source.kind == "flow":
@@ -280,31 +309,40 @@ def _frame_context(seq: Sequence, cfg: SynthConfig):
     lens = ThinLens(cfg.focal_length_mm, cfg.f_number, cfg.focus_m) if wants_defocus else None
     ts = seq.timestamps_s
     dt = float(np.median(np.diff(ts))) if len(ts) > 1 else 1.0 / 30.0
-    return source, lens, seq.intrinsics.K, seq.intrinsics.fx, dt
+    sensor = cfg.sensor.resolved()
+    if gains is None:
+        gains = {}
+        if sensor.auto_exposure and not cfg.pairs and indices:
+            meter = [seq.metering_luminance(i) for i in progress_bar(indices, desc="exposure meter", unit="frame",
+                                                                       enabled=False)]
+            gains = {i: float(g) for i, g in zip(indices, auto_exposure_gains(np.asarray(meter), sensor))}
+    k = seq.intrinsics
+    vignette = vignetting_map(k.height, k.width, sensor.vignetting, k.cx, k.cy) if sensor.vignetting > 0 else None
+    return _Context(source, lens, seq.intrinsics.K, seq.intrinsics.fx, dt, sensor, gains, vignette)
 
 
-def _worker_init(spec: dict, cfg: SynthConfig, out: Path, threads: int) -> None:
+def _worker_init(spec: dict, cfg: SynthConfig, out: Path, threads: int, gains: dict[int, float]) -> None:
     import torch
 
     from ..datasets.registry import reopen_sequence
 
     torch.set_num_threads(threads)
     seq = reopen_sequence(spec)
-    _WORKER.update(seq=seq, cfg=cfg, out=out, ctx=_frame_context(seq, cfg))
+    _WORKER.update(seq=seq, cfg=cfg, out=out, ctx=_frame_context(seq, cfg, gains=gains))
 
 
 def _worker_run(chunk: list[int]) -> list[dict]:
-    seq, cfg, out = _WORKER["seq"], _WORKER["cfg"], _WORKER["out"]
-    source, lens, K, fx, dt = _WORKER["ctx"]
+    seq, cfg, out, ctx = _WORKER["seq"], _WORKER["cfg"], _WORKER["out"], _WORKER["ctx"]
     recs = []
     for i in chunk:
-        rec, writes = _synthesize_frame(seq, source, cfg, lens, K, fx, dt, i, out)
+        rec, writes = _synthesize_frame(seq, ctx, cfg, i, out)
         _write_all(writes)
         recs.append(rec)
     return recs
 
 
-def _run_workers(seq: Sequence, cfg: SynthConfig, out: Path, todo: list[int], log_done, progress: bool) -> None:
+def _run_workers(seq: Sequence, cfg: SynthConfig, out: Path, todo: list[int], log_done, progress: bool,
+                 gains: dict[int, float]) -> None:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -315,9 +353,9 @@ def _run_workers(seq: Sequence, cfg: SynthConfig, out: Path, todo: list[int], lo
     size = max(2, -(-len(todo) // (4 * n)))  # about four runs per worker
     chunks = [todo[k:k + size] for k in range(0, len(todo), size)]
     threads = max(1, (os.cpu_count() or 1) // n)
-    ctx = multiprocessing.get_context("spawn")  # never fork a process that has started torch threads
-    with ProcessPoolExecutor(n, mp_context=ctx, initializer=_worker_init,
-                             initargs=(seq.open_spec, cfg, out, threads)) as ex:
+    mp_ctx = multiprocessing.get_context("spawn")  # never fork a process that has started torch threads
+    with ProcessPoolExecutor(n, mp_context=mp_ctx, initializer=_worker_init,
+                             initargs=(seq.open_spec, cfg, out, threads, gains)) as ex:
         futures = [ex.submit(_worker_run, c) for c in chunks]
         bar = progress_counter(len(todo), desc=f"synthesize ({n} workers)", unit="frame", enabled=progress)
         try:
@@ -334,10 +372,11 @@ def _run_workers(seq: Sequence, cfg: SynthConfig, out: Path, todo: list[int], lo
             bar.close()
 
 
-def _synthesize_frame(seq, source, cfg: SynthConfig, lens, K, fx, dt, i: int, out: Path
+def _synthesize_frame(seq, ctx: _Context, cfg: SynthConfig, i: int, out: Path
                       ) -> tuple[dict, list[tuple[Path, np.ndarray, int]]]:
     """Compute output frame ``i``: its record (for the manifest) and the images to write (path, pixels,
     JPEG quality). No file is written here."""
+    source, lens, K, fx, dt, sensor = ctx.source, ctx.lens, ctx.K, ctx.fx, ctx.dt, ctx.sensor
     frame = seq[i]
     rng = np.random.default_rng([cfg.seed, i])
     blur_type = "motion"
@@ -346,7 +385,7 @@ def _synthesize_frame(seq, source, cfg: SynthConfig, lens, K, fx, dt, i: int, ou
     frac = exposure_fraction(cfg, i, rng)
     if cfg.exposure_s is None:
         E = frac * dt
-    else:  # seconds; a schedule scales them by its fraction relative to --exposure
+    else:  # seconds; a schedule scales them by its per-frame fraction relative to --exposure
         E = cfg.exposure_s * (1.0 if cfg.schedule == "constant" else (frac / cfg.exposure if cfg.exposure > 0 else 0.0))
     use_defocus = lens is not None and (blur_type in ("defocus", "mixed") if cfg.pairs else cfg.defocus)
     if cfg.pairs and blur_type == "defocus":
@@ -359,9 +398,11 @@ def _synthesize_frame(seq, source, cfg: SynthConfig, lens, K, fx, dt, i: int, ou
     acc = None
     mid: Latent | None = None
     radii = []
+    sub_depths = []
     for tk, lat in zip(times, source.latents(i, times)):
         if tk == t_mid:
             mid = lat
+        sub_depths.append(lat.depth_m)
         img = lat.rgb
         if use_defocus:
             if lat.depth_m is None:
@@ -375,10 +416,15 @@ def _synthesize_frame(seq, source, cfg: SynthConfig, lens, K, fx, dt, i: int, ou
     blur_lin = (acc / len(times)).astype(np.float32)
     if mid is None:
         mid = source.latent(i, float(t_mid))
+    # the camera: vignetting and gain in linear light, noise (its shot term scales with the gain), response
+    gain = ctx.gains.get(i, 1.0) if not cfg.pairs else 1.0
+    shade = gain if ctx.vignette is None else ctx.vignette[..., None] * gain
+    blur_lin = blur_lin * shade if (gain != 1.0 or ctx.vignette is not None) else blur_lin
+    sharp_lin = mid.rgb * shade if (gain != 1.0 or ctx.vignette is not None) else mid.rgb
     if cfg.noise:
-        blur_lin = poisson_gaussian(blur_lin, cfg.noise_gain, cfg.noise_read, rng)
-    blur8 = linear_to_srgb8(blur_lin)
-    sharp8 = linear_to_srgb8(mid.rgb)
+        blur_lin = poisson_gaussian(blur_lin, cfg.noise_gain * gain, cfg.noise_read, rng)
+    blur8 = encode_response(blur_lin, sensor)
+    sharp8 = encode_response(sharp_lin, sensor)
     if cfg.jpeg_quality is not None:
         blur8 = jpeg_roundtrip(blur8, cfg.jpeg_quality)
 
@@ -411,7 +457,7 @@ def _synthesize_frame(seq, source, cfg: SynthConfig, lens, K, fx, dt, i: int, ou
                            "subframes": cfg.subframes, "blur_path_mean_px": path_mean, "blur_path_max_px": path_max,
                            "defocus_radius_mean_px": float(np.mean([r.mean() for r in radii])) if radii else 0.0,
                            "defocus_radius_max_px": float(max(r.max() for r in radii)) if radii else 0.0,
-                           "source_rgb": str(frame.rgb_path) if frame.rgb_path else None}
+                           "gain": float(gain), "source_rgb": str(frame.rgb_path) if frame.rgb_path else None}
     if T_mid is not None:
         rec["T_wc"] = pose_to_tum(T_mid).tolist()
         rec["T_wc_start"] = pose_to_tum(T_start).tolist()
@@ -424,12 +470,43 @@ def _synthesize_frame(seq, source, cfg: SynthConfig, lens, K, fx, dt, i: int, ou
         stem = TumWriter.file_stem(t_mid)
         files = [f"rgb/{stem}{ext}", f"sharp/{stem}.png"]
         writes = [(out / files[0], blur8, q), (out / files[1], sharp8, q)]
-        depth = frame.depth_m() if source.kind == "reprojection" else mid.depth_m
+        depth = _sensor_depth(seq, ctx, frame, i, times, sub_depths, mid, rec, cfg.seed)
         if depth is not None:
             files.append(f"depth/{stem}.png")
             writes.append((out / files[-1], depth_to_png16(depth), q))
     rec["files"] = files
     return rec, writes
+
+
+def _sensor_depth(seq, ctx: _Context, frame, i: int, times: np.ndarray, sub_depths: list, mid: Latent,
+                  rec: dict, seed: int) -> np.ndarray | None:
+    """The depth file of output frame ``i`` through the sensor model (module ``sensor``: exposure integration,
+    misregistration, range, shadows, dropouts, noise, quantisation); records what it did in ``rec``. None when the
+    input has no depth."""
+    sensor = ctx.sensor
+    raw = frame.depth_m() if ctx.source.kind == "reprojection" else None  # a real sensor's own holes
+    if mid.depth_m is None and raw is None:
+        return None
+    offset = float(sensor.depth_time_offset_s)
+    if offset:  # the depth exposure, shifted in time
+        sub_depths = [lat.depth_m for lat in ctx.source.latents(i, times + offset)]
+    if sensor.depth_integration == "exposure" and all(d is not None for d in sub_depths) and len(set(times)) > 1:
+        depth = integrate_depth(sub_depths)
+    elif offset:
+        depth = ctx.source.latent(i, float(frame.timestamp_s + offset)).depth_m
+    else:
+        depth = raw if raw is not None else mid.depth_m
+    if raw is not None:
+        depth = np.where(raw > 0, depth, 0.0).astype(np.float32)
+    if not sensor.has_depth_effects:
+        rec["depth_valid_fraction"] = float((depth > 0).mean())
+        return depth
+    rng = np.random.default_rng([seed, i, 1])  # its own stream: depth effects leave the colour noise unchanged
+    lum = luminance(mid.rgb) if sensor.depth_dark_threshold > 0 else None
+    depth, lost = apply_depth_sensor(depth, lum, ctx.K, sensor, rng)
+    rec["depth_valid_fraction"] = float((depth > 0).mean())
+    rec["depth_invalidated"] = {k: round(v, 6) for k, v in lost.items()}
+    return depth
 
 
 def _finalize(out: Path, seq: Sequence, cfg: SynthConfig, recs: list[dict], writer: TumWriter | None,
