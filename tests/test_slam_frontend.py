@@ -134,6 +134,49 @@ def test_router_on_a_photograph_sharp_deblurred_and_failed():
     assert Router().route(severe, field=field).frame_class == "deblurred"
 
 
+class _NoiseAmplifier:
+    """A 'deblurrer' that only amplifies noise: it adds pixel noise and sharpens nothing."""
+
+    def __init__(self, sigma: float = 0.01):
+        self.rng = np.random.default_rng(0)
+        self.sigma = sigma
+
+    def deblur(self, rgb_linear, field=None, depth_m=None):
+        x = np.asarray(rgb_linear, dtype=np.float32)
+        return np.clip(x + self.rng.normal(0, self.sigma, x.shape).astype(np.float32), 0, 1)
+
+
+def test_success_test_fails_a_deblurrer_that_only_amplifies_noise():
+    severe, field = _line_blur(_photo("chelsea"), 15, 30)
+    noisy = _NoiseAmplifier()
+    paper = Router(FrontendConfig(success_test="paper"), deblurrer=noisy)
+    d = paper.route(severe, field=field)
+    assert d.laplacian_ratio < 0.99 and d.frame_class == "deblurred"  # the raw ratio takes noise for sharpening
+    robust = Router(FrontendConfig(), deblurrer=_NoiseAmplifier())
+    d = robust.route(severe, field=field)
+    assert d.laplacian_ratio > 0.9 and d.sharpness < d.fail_threshold and d.frame_class == "failed"
+    # a real deblurrer with the true kernel still passes both tests
+    for test in ("robust", "paper"):
+        d = Router(FrontendConfig(success_test=test)).route(severe, field=field)
+        assert d.frame_class == "deblurred" and d.laplacian_ratio < 0.8
+    # and a deblurrer that does nothing fails both
+    for test in ("robust", "paper"):
+        d = Router(FrontendConfig(success_test=test, deblurrer="none")).route(severe, field=field)
+        assert d.frame_class == "failed"
+    with pytest.raises(ConfigError, match="success_test"):
+        FrontendConfig(success_test="magic")
+
+
+def test_robust_laplacian_ratio_ignores_pixel_noise():
+    img = _photo("astronaut")
+    rng = np.random.default_rng(1)
+    noisy = np.clip(img.astype(np.float64) + rng.normal(0, 8, img.shape), 0, 255).astype(np.uint8)
+    assert laplacian_ratio(img, noisy) < 0.7  # the paper's ratio: noise looks like sharpening
+    assert laplacian_ratio(img, noisy, sigma_px=2.0) == pytest.approx(1.0, abs=0.05)
+    blurry, _ = _line_blur(img, 9, 0)
+    assert laplacian_ratio(blurry, img, sigma_px=2.0) < 0.6  # real sharpening still shows
+
+
 def test_router_on_the_real_gopro_pair(shared_data):
     from blurbench.io import read_rgb
 

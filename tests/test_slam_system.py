@@ -64,6 +64,13 @@ def test_end_to_end_outputs_and_accuracy(demo_run):
     rt = json.loads((out / "runtime.json").read_text())
     assert rt["frames"] == len(seq) and rt["peak_rss_mb"] > 0 and {"mapping", "track", "route"} <= set(rt["stage_s"])
     assert len(list((out / "renders").glob("*.png"))) == res.keyframes
+    # held-out views: frame 5 (k mod 10 = 5) never became a keyframe; it is rendered at its estimated pose and scored
+    assert rows[5]["keyframe"] == "0"
+    assert [p.name for p in (out / "renders_heldout").iterdir()] == ["000005.png"]
+    h = m["heldout"]
+    assert h["count"] == 1 and 15 < h["psnr_db"] < 50 and h["psnr_raw_db"] <= h["psnr_db"] + 1e-9
+    assert m["contract"]["data_kind"] == "synthetic" and "never a keyframe" in m["contract"]["heldout"]
+    assert "exposure_fraction" in rows[0]
 
 
 def test_ablation_modes_route_as_documented(tmp_path):
@@ -78,25 +85,40 @@ def test_ablation_modes_route_as_documented(tmp_path):
     assert all(r["detector_score"] == "" for r in rows)
 
 
-def test_failed_frames_are_extrapolated_not_tracked(tmp_path, monkeypatch):
-    seq = open_sequence("demo:160x120", num_frames=6)
-    sysm = SlamSystem(seq, _cfg(final_iterations=0), tmp_path / "o", progress=False)
-    real_route = sysm.router.route
+@pytest.mark.parametrize("failed_pose", ["predicted", "tracked"])
+def test_failed_frames_extrapolated_or_tracked(tmp_path, monkeypatch, failed_pose):
+    import dataclasses
 
-    def route(rgb, *a, **k):
-        d = real_route(rgb, *a, **k)
-        if len(sysm.records) == 4:  # the fifth frame "fails"
-            d.frame_class = "failed"
+    from blurbench.slam.frontend import PENDING
+
+    seq = open_sequence("demo:160x120", num_frames=6)
+    sysm = SlamSystem(seq, _cfg(final_iterations=0, failed_pose=failed_pose), tmp_path / "o", progress=False)
+    real_classify, real_restore = sysm.router.classify, sysm.router.restore
+
+    def classify(rgb):
+        d = real_classify(rgb)
+        if len(sysm.records) == 4:  # the fifth frame is blurry ...
+            d = dataclasses.replace(d, frame_class=PENDING, blurry=True)
         return d
 
-    monkeypatch.setattr(sysm.router, "route", route)
+    def restore(rgb, dec, *a, **k):  # ... and its deblurring fails
+        return dataclasses.replace(real_restore(rgb, dec, *a, **k), frame_class="failed")
+
+    monkeypatch.setattr(sysm.router, "classify", classify)
+    monkeypatch.setattr(sysm.router, "restore", restore)
     sysm.run()
     ts, T = sysm.trajectory()
     rec = sysm.records[4]
-    assert rec.frame_class == "failed" and not rec.tracked
-    # its pose is the constant-velocity extrapolation of the two before it (estimated poses, as they were then;
-    # no loop or global correction changed keyframe poses between: final_iterations=0 and no loop in 6 frames)
-    assert np.allclose(T[4], extrapolate_pose(T[2], T[3], 2.0), atol=2e-3)
+    assert rec.frame_class == "failed"
+    # paper: its pose is the constant-velocity extrapolation of the two before it (estimated poses, as they were
+    # then; no loop or global correction changed keyframe poses between: final_iterations=0, no loop in 6 frames)
+    extrapolated = np.allclose(T[4], extrapolate_pose(T[2], T[3], 2.0), atol=2e-3)
+    if failed_pose == "predicted":
+        assert not rec.tracked and extrapolated
+    else:  # tracked on the observation: the tracker's pose, close to the ground truth
+        assert rec.tracked and rec.track_ok
+        gt = seq[4].T_wc
+        assert np.linalg.norm(T[4][:3, 3] - gt[:3, 3]) < 0.01
 
 
 def test_interrupt_writes_checkpoint_and_resume_finishes(tmp_path, monkeypatch):
@@ -159,3 +181,65 @@ def test_cli_slam_runs_and_prints_its_evaluation(tmp_path, monkeypatch, capsys):
     assert rc == 0 and "ATE RMSE" in out and "keyframe PSNR" in out
     assert (tmp_path / "o" / "metrics.json").is_file()
     assert main(["-q", "slam", "--seq", "demo", "--blur-handling", "maybe", "--out", str(tmp_path / "x")]) == 2
+
+
+def _out_and_back_sequence(n: int = 28, fps: float = 10.0):
+    """The demo room seen along an out-and-back path: from a desk view 0.3 m sideways with a 12° turn and back to
+    the start (frame n/2 .. n: the same views again), rendered exactly."""
+    from blurbench.color import linear_to_srgb8
+    from blurbench.datasets.base import Frame, Sequence
+    from blurbench.datasets.demo import DemoRenderer, demo_intrinsics, demo_trajectory
+    from blurbench.geometry import make_T, rotation_exp
+
+    K = demo_intrinsics(160, 120)
+    renderer = DemoRenderer(K, supersample=1)
+    traj = demo_trajectory()
+    T0 = traj.T_wc[int(np.searchsorted(traj.timestamps_s, traj.timestamps_s[0] + 2.0))]
+    frames = []
+    for i in range(n):
+        u = min(i, n // 2) / (n // 2) if i <= n // 2 else (n - 1 - i) / (n - 1 - n // 2)  # 0 -> 1 -> 0
+        u = float(np.clip(u, 0.0, 1.0))
+        T = T0 @ make_T(rotation_exp(np.array([0.0, np.radians(-12.0) * u, 0.0])), np.array([0.3 * u, 0.0, 0.0]))
+        frames.append(Frame(i, 1000.0 + i / fps, K, f"{i:04d}",
+                            rgb_loader=(lambda T=T: linear_to_srgb8(renderer.render(T)[0])),
+                            depth_loader=(lambda T=T: renderer.render(T)[1]), T_wc=T))
+    return Sequence("out-and-back", "memory", frames)
+
+
+def test_loop_closure_inside_the_system_lowers_the_error_after_it(tmp_path, monkeypatch):
+    """Odometry is given a drift (every alignment's result is off by 3 mm and 0.3°); the camera returns to its start,
+    the loop detector recognises the first keyframe, and the pose graph pulls the trajectory back: the frames after
+    the loop are closer to the ground truth than without loop closure."""
+    from blurbench.geometry import make_T, rotation_exp
+    from blurbench.slam import tracking
+
+    real_track = tracking.track
+    bias = make_T(rotation_exp(np.array([0.0, 0.0, np.radians(0.3)])), np.array([0.003, 0.0, 0.0]))
+
+    def drifting(ref, cur, T_init, cfg):
+        r = real_track(ref, cur, T_init, cfg)
+        r.T_ref_cur = r.T_ref_cur @ bias
+        return r
+
+    monkeypatch.setattr(tracking, "track", drifting)
+    seq = _out_and_back_sequence()
+    common = dict(blur_handling="off", final_iterations=0, global_every=0, heldout_every=0, write_renders=False,
+                  keyframe_translation_m=0.04, keyframe_rotation_deg=3.0, **{"loop.min_time_gap_s": 1.0})
+    runs = {}
+    for loops in (True, False):
+        res = run_slam(seq, _cfg(loop_closure=loops, **common), tmp_path / f"loops-{loops}", progress=False)
+        runs[loops] = res
+    assert runs[True].loops >= 1 and runs[False].loops == 0
+    rt = json.loads((runs[True].out_dir / "runtime.json").read_text())
+    first = min(lp["query_kf"] for lp in rt["loops"])
+    kf_frames = [int(r["index"]) for r in csv.DictReader(open(runs[True].out_dir / "frames.csv"))
+                 if r["keyframe"] == "1"]
+    after = kf_frames[first]  # the frame whose keyframe closed the first loop
+    gt = np.stack([f.T_wc for f in seq])
+
+    def err_after(res):  # no alignment: the first frame anchors both at the ground truth
+        T = np.loadtxt(res.out_dir / "trajectory.txt")[:, 1:4]
+        return float(np.sqrt(np.mean(np.sum((T[after:] - gt[after:, :3, 3]) ** 2, axis=1))))
+
+    with_loops, without = err_after(runs[True]), err_after(runs[False])
+    assert with_loops < 0.5 * without, (with_loops, without)

@@ -69,6 +69,9 @@ MAX_LAPLACIAN_RATIO = 0.99
 blurry)."""
 LAPLACIAN_KERNEL = np.array([[0.0, 1.0, 0.0], [1.0, -4.0, 1.0], [0.0, 1.0, 0.0]])
 FRAME_CLASSES = ("sharp", "deblurred", "failed")
+PENDING = "blurry"
+"""The class of a frame :meth:`Router.classify` found blurry, before :meth:`Router.restore` decides."""
+SUCCESS_TESTS = ("robust", "paper")
 BLUR_HANDLING = ("detector", "off", "all")
 
 _REPO_DETECTOR = Path(__file__).resolve().parents[2] / "reports" / "study" / "detector.json"
@@ -324,10 +327,19 @@ def laplacian_variance(img: np.ndarray) -> float:
     return float(lap.var())
 
 
-def laplacian_ratio(img_in: np.ndarray, img_deblurred: np.ndarray) -> float:
+def laplacian_ratio(img_in: np.ndarray, img_deblurred: np.ndarray, sigma_px: float = 0.0) -> float:
     """``Var(∇²I_in) / Var(∇²I_deblurred)`` (BRIEF §3): below 1 when deblurring sharpened the image. Two flat
-    images give 1; a flat output of a textured input gives ``inf``."""
-    a, b = laplacian_variance(img_in), laplacian_variance(img_deblurred)
+    images give 1; a flat output of a textured input gives ``inf``.
+
+    ``sigma_px > 0``: both images are first smoothed by a Gaussian of that standard deviation (pixels), so the ratio
+    compares the Laplacian of Gaussian, the edges at and above that scale: pixel noise, which a deblurrer amplifies
+    most, no longer counts as sharpening (the LoG of white noise has ~1/200 of the 5-point Laplacian's variance at
+    σ = 1 px, an edge keeps most of its response)."""
+    a_img, b_img = _grey_srgb(img_in), _grey_srgb(img_deblurred)
+    if sigma_px > 0:
+        a_img = cv2.GaussianBlur(a_img, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT_101)
+        b_img = cv2.GaussianBlur(b_img, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT_101)
+    a, b = laplacian_variance(a_img), laplacian_variance(b_img)
     if b == 0:
         return 1.0 if a == 0 else math.inf
     return a / b
@@ -368,6 +380,14 @@ class FrontendConfig:
                                         "(overrides fail_fraction)")
     max_laplacian_ratio: float = _f(MAX_LAPLACIAN_RATIO, "failure test: deblurring failed above this "
                                                          "Var(∇²I_in)/Var(∇²I_deblurred)")
+    success_test: str = _f("robust", "deblurring success test: robust (the Laplacian ratio of both images smoothed "
+                                     "by a Gaussian of success_sigma_px, failed above robust_max_ratio: amplified "
+                                     "pixel noise does not pass for sharpening) | paper (the authors' ratio on the raw "
+                                     "images, failed above max_laplacian_ratio); both also need the frame severely "
+                                     "blurry")
+    success_sigma_px: float = _f(2.0, "success_test=robust: Gaussian σ in pixels before the Laplacian")
+    robust_max_ratio: float = _f(0.9, "success_test=robust: deblurring failed above this ratio (it must raise the "
+                                      "edge energy at the σ scale by at least 1/0.9 ≈ 11 %)")
     deblurrer: str = _f("richardson_lucy", "richardson_lucy | wiener | onnx | none")
     deblur_iterations: int = _f(30, "richardson_lucy: iterations (fixed count)")
     tv_weight: float = _f(0.002, "richardson_lucy: total-variation weight λ (0 = plain RL)")
@@ -383,6 +403,12 @@ class FrontendConfig:
             raise ConfigError(f"blur_handling must be one of {', '.join(BLUR_HANDLING)}, not {self.blur_handling!r}")
         if not 0 < self.fail_fraction <= 1:
             raise ConfigError(f"fail_fraction must be in (0, 1], got {self.fail_fraction}")
+        if self.success_test not in SUCCESS_TESTS:
+            raise ConfigError(f"success_test must be one of {', '.join(SUCCESS_TESTS)}, not {self.success_test!r}")
+        if not self.success_sigma_px > 0:
+            raise ConfigError(f"success_sigma_px must be > 0, got {self.success_sigma_px}")
+        if not 0 < self.robust_max_ratio <= 1:
+            raise ConfigError(f"robust_max_ratio must lie in (0, 1], got {self.robust_max_ratio}")
         if self.blur_samples is not None and self.blur_samples < 1:
             raise ConfigError(f"blur_samples must be ≥ 1, got {self.blur_samples}")
         if not 0 <= self.exposure_fraction <= 1:
@@ -485,7 +511,7 @@ class Router:
 
     def route(self, rgb: np.ndarray, field=None, depth_m: np.ndarray | None = None, *, K: np.ndarray | None = None,
               exposure: "ExposurePoses | None" = None, first: bool = False) -> RouteDecision:
-        """Decide one frame.
+        """Decide one frame: :meth:`classify`, then :meth:`restore` when it is blurry.
 
         rgb: sRGB ``uint8 [H, W, 3]``; field: the per-pixel blur field ``[S, H, W, 2]``
         (:func:`blurbench.slam.deblur.motion_blur_field`), or a zero-argument callable returning it (called only when
@@ -495,6 +521,15 @@ class Router:
         needed. first: the first frame of a run (no motion estimate: no field; never ``failed``, since there is no
         earlier pose to extrapolate from: it anchors the trajectory). A frame the detector's metric is undefined on
         (a constant image) is ``failed`` with no score: there is nothing to deblur or track on."""
+        dec = self.classify(rgb)
+        if dec.frame_class != PENDING:
+            return dec
+        return self.restore(rgb, dec, field, depth_m, K=K, exposure=exposure, first=first)
+
+    def classify(self, rgb: np.ndarray) -> RouteDecision:
+        """The detector's half of :meth:`route`: ``sharp``, ``failed`` (the metric is undefined on the frame), or
+        :data:`PENDING` (blurry: :meth:`restore` decides between ``deblurred`` and ``failed``). Updates the threshold
+        policy's history."""
         t0 = time.perf_counter()
         img = np.asarray(rgb)
         if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
@@ -521,7 +556,19 @@ class Router:
             if sharp >= thr:
                 timings["total"] = time.perf_counter() - t0
                 return RouteDecision("sharp", score, sharp, thr, fail, False, timings=timings)
+        timings["total"] = time.perf_counter() - t0
+        return RouteDecision(PENDING, score, sharp, thr, fail, True, timings=timings)
+
+    def restore(self, rgb: np.ndarray, decision: RouteDecision, field=None, depth_m: np.ndarray | None = None, *,
+                K: np.ndarray | None = None, exposure: "ExposurePoses | None" = None,
+                first: bool = False) -> RouteDecision:
+        """The deblurring half of :meth:`route` for a :data:`PENDING` decision: deblur with the blur field (given, or
+        built from ``K``, ``depth_m`` and ``exposure``) and apply the success test (``deblurred`` or ``failed``)."""
+        if decision.frame_class != PENDING:
+            raise ConfigError(f"restore() takes a pending (blurry) decision, not {decision.frame_class!r}")
+        img = np.asarray(rgb)
         t1 = time.perf_counter()
+        timings = dict(decision.timings)
         if first:
             field = None
         elif callable(field):
@@ -534,12 +581,15 @@ class Router:
         out = linear_to_srgb8(lin)
         t3 = time.perf_counter()
         timings["deblur"] = t3 - t2
-        ratio = laplacian_ratio(img, out)
-        failed = not first and deblur_failed(ratio, sharp, fail, self.config.max_laplacian_ratio)
+        robust = self.config.success_test == "robust"
+        ratio = laplacian_ratio(img, out, self.config.success_sigma_px if robust else 0.0)
+        failed = not first and deblur_failed(ratio, decision.sharpness, decision.fail_threshold,
+                                             self.config.robust_max_ratio if robust
+                                             else self.config.max_laplacian_ratio)
         timings["check"] = time.perf_counter() - t3
-        timings["total"] = time.perf_counter() - t0
-        return RouteDecision("failed" if failed else "deblurred", score, sharp, thr, fail, True, ratio, out, lin,
-                             timings)
+        timings["total"] = timings.get("total", 0.0) + time.perf_counter() - t1
+        return dataclasses.replace(decision, frame_class="failed" if failed else "deblurred", laplacian_ratio=ratio,
+                                   deblurred=out, deblurred_linear=lin, timings=timings)
 
     __call__ = route
 

@@ -35,10 +35,11 @@ PARAM_NAMES = ("means", "quats", "log_scales", "opacity_logits", "colors")
 class GrowthConfig:
     """How new Gaussians are seeded from an RGB-D frame."""
 
-    stride: int = 1
-    """Seed one Gaussian per ``stride x stride`` pixel block (at the mapping resolution). 1 (a Gaussian per pixel)
-    is what fine texture needs: on the demo scene one sharp 320x240 view reaches 34.8 dB in 100 iterations from
-    stride 1 against 28.1 dB from stride 2 (scale_factor 1), at twice the cost per iteration."""
+    stride: int = 2
+    """Seed one Gaussian per ``stride x stride`` pixel block (at the mapping resolution). 2 by default: on the views
+    the map was not trained on (held-out frames of the kitchen suite, ``blurbench bench slam``) it renders at least
+    as well as a Gaussian per pixel and maps twice as fast; stride 1 fits the training views themselves closer
+    (one sharp 320x240 demo view: 34.8 dB in 100 iterations against 28.1 dB from stride 2)."""
     init_opacity: float = 0.7
     """Initial opacity of a new Gaussian (sigmoid of its logit)."""
     scale_factor: float = 0.6
@@ -153,6 +154,48 @@ class GaussianMap:
         big = self.log_scales.max(-1).values > float(np.log(max_scale_m))
         finite = torch.isfinite(self.means).all(-1) & torch.isfinite(self.log_scales).all(-1)
         return (op >= min_opacity) & ~big & finite
+
+    @torch.no_grad()
+    def visible_mask(self, T_wc_list: list[np.ndarray], K: torch.Tensor, width: int, height: int,
+                     near: float, far: float) -> torch.Tensor:
+        """``[N]`` bool: Gaussians that may contribute to a render from any of the poses ``T_wc_list`` — the centre
+        in front of the camera within ``[near, far]`` and within the image grown by the Gaussian's 3σ footprint
+        (largest axis) plus 2 px. A superset of what the rasteriser draws, so rendering only these gives the same
+        images."""
+        n = len(self)
+        vis = torch.zeros(n, dtype=torch.bool, device=self.device)
+        if n == 0:
+            return vis
+        fx, fy, cx, cy = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+        s_max = torch.exp(self.log_scales.max(-1).values)
+        for T_wc in T_wc_list:
+            T_cw = torch.as_tensor(np.linalg.inv(np.asarray(T_wc, dtype=np.float64)), dtype=self.means.dtype,
+                                   device=self.device)
+            p = self.means @ T_cw[:3, :3].T + T_cw[:3, 3]
+            z = p[:, 2]
+            zc = z.clamp_min(1e-6)
+            r = 3.0 * s_max * max(fx, fy) / zc + 2.0
+            u = fx * p[:, 0] / zc + cx
+            v = fy * p[:, 1] / zc + cy
+            vis |= ((z > near - 3.0 * s_max) & (z < far + 3.0 * s_max) & (u > -r) & (u < width - 1 + r)
+                    & (v > -r) & (v < height - 1 + r))
+        return vis
+
+    @torch.no_grad()
+    def split_off(self, keep: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Keep the Gaussians where ``keep [N]`` holds and return the others (parameters and anchors) for
+        :meth:`merge`."""
+        rest = {n: getattr(self, n).detach()[~keep] for n in PARAM_NAMES}
+        rest["anchor"] = self.anchor[~keep]
+        for n in PARAM_NAMES:
+            setattr(self, n, getattr(self, n).detach()[keep])
+        self.anchor = self.anchor[keep]
+        return rest
+
+    @torch.no_grad()
+    def merge(self, rest: dict[str, torch.Tensor]) -> None:
+        """Append Gaussians returned by :meth:`split_off`."""
+        self._append(*(rest[n] for n in PARAM_NAMES), rest["anchor"])
 
     # ------------------------------------------------------------------------------------------ deformation
     @torch.no_grad()

@@ -44,7 +44,12 @@ class MappingConfig:
     """Optimisation settings (learning rates are Adam step sizes in the parameter's units)."""
 
     iterations: int = 30
-    """Iterations per new keyframe."""
+    """Iterations per new keyframe (the most, with ``iterations_per_frame``)."""
+    iterations_per_frame: int = 0
+    """When > 0: a new keyframe gets this many iterations per frame since the previous keyframe, between
+    ``iterations_min`` and ``iterations`` (0: always ``iterations``)."""
+    iterations_min: int = 5
+    """The fewest iterations a keyframe gets with ``iterations_per_frame``."""
     window: int = 10
     """Keyframes in the sliding window (the newest ones)."""
     lambda_rgb: float = 0.8
@@ -82,6 +87,9 @@ class MappingConfig:
     prune_opacity: float = 0.005
     prune_scale_m: float = 0.5
     max_gaussians: int = 200000
+    local_map: bool = True
+    """Optimise only the Gaussians the window's keyframes can see (their centres, grown by 3σ, inside a window view);
+    the images are the same, the cost no longer grows with the whole map."""
     near: float = 0.05
     far: float = 20.0
     seed: int = 0
@@ -117,6 +125,10 @@ class FrameModel(Protocol):
         through :attr:`last_means2d` for densification."""
         ...
 
+    def poses(self, T_wc: np.ndarray) -> list[np.ndarray]:
+        """The camera poses ``predict`` renders from, for a keyframe at ``T_wc`` (what the local map must cover)."""
+        ...
+
 
 def _render(gmap: GaussianMap, T_wc: np.ndarray, K: torch.Tensor, width: int, height: int,
             pose_delta: torch.Tensor | None, cfg: MappingConfig):
@@ -135,6 +147,9 @@ class SharpFrameModel:
         self.last_means2d = out.means2d
         return out.rgb, out.depth_normalised, out.alpha
 
+    def poses(self, T_wc):
+        return [T_wc]
+
 
 class SubframeModel:
     """Virtual sub-frames (BRIEF §4): the average, in linear light, of ``n_sub`` renders at poses interpolated from
@@ -148,11 +163,14 @@ class SubframeModel:
         self.T_mid_end = np.asarray(T_mid_end, dtype=np.float64)
         self.n_sub = max(1, int(n_sub))
 
+    def poses(self, T_wc):
+        return [T_wc @ interpolate_pose(self.T_mid_start, self.T_mid_end, float(u))
+                for u in np.linspace(0.0, 1.0, self.n_sub)]
+
     def predict(self, gmap, kf, K, width, height, pose_delta, cfg):
         rgbs, depths, alphas, m2 = [], [], [], []
-        for u in np.linspace(0.0, 1.0, self.n_sub):
-            T_rel = interpolate_pose(self.T_mid_start, self.T_mid_end, float(u))
-            out = _render(gmap, kf.T_wc @ T_rel, K, width, height, pose_delta, cfg)
+        for T in self.poses(kf.T_wc):
+            out = _render(gmap, T, K, width, height, pose_delta, cfg)
             rgbs.append(srgb_to_linear_torch(out.rgb.clamp(0, 1)))
             depths.append(out.depth_normalised)
             alphas.append(out.alpha)
@@ -204,6 +222,18 @@ class Mapper:
             return {"iterations": 0}
         opt_poses = c.optimize_poses if optimize_poses is None else optimize_poses
         fixed = {0} if fixed_kf_ids is None else set(fixed_kf_ids)
+        # only the Gaussians the window's views can see take part (a local map): the others would get no gradient
+        # but cost projection, autograd and Adam time every iteration; they are put back afterwards
+        frozen = None
+        if c.local_map:
+            poses = [T for kf in window for T in kf.model.poses(kf.T_wc)]
+            vis = gmap.visible_mask(poses, self.K, self.width, self.height, c.near, c.far)
+            if not bool(vis.all()):
+                frozen = gmap.split_off(vis)
+        if len(gmap) == 0:
+            if frozen is not None:
+                gmap.merge(frozen)
+            return {"iterations": 0}
         leaves = {n: t.detach().clone().requires_grad_(True) for n, t in gmap.params().items()}
         for n, t in leaves.items():
             setattr(gmap, n, t)
@@ -239,6 +269,8 @@ class Mapper:
         for kf in window:
             kf.exposure = kf.exposure.detach()
         removed = gmap.keep_only(gmap.prune_mask(c.prune_opacity, c.prune_scale_m))
+        if frozen is not None:
+            gmap.merge(frozen)
         self.iterations_done += iterations
         return {"iterations": iterations, "l1_first": l1s[0], "l1_last": l1s[-1], "pruned": removed,
                 "gaussians": len(gmap)}

@@ -76,6 +76,9 @@ class FrameRecord:
     T_kf_frame: np.ndarray
     time_s: float
     stage_s: dict[str, float] = field(default_factory=dict)
+    exposure_fraction: float | None = None
+    """The exposure / frame interval the blur of this frame was modelled with (estimated for blurry frames with
+    ``blur_aware_tracking``, else the configured value; None for sharp frames)."""
 
 
 @dataclass
@@ -103,6 +106,10 @@ class SlamResult:
             if m.get("psnr_db") is not None:
                 parts.append(f"keyframe PSNR {m['psnr_db']:.2f} dB, SSIM {m['ssim']:.4f}"
                              + (f", LPIPS {m['lpips']:.4f}" if m.get("lpips") is not None else ""))
+            h = m.get("heldout")
+            if h and h.get("psnr_db") is not None:
+                parts.append(f"held-out views ({h['count']}) PSNR {h['psnr_db']:.2f} dB ({h['psnr_raw_db']:.2f} dB "
+                             "without exposure fit)")
             if parts:
                 s += "\n" + ", ".join(parts)
         if self.interrupted:
@@ -182,7 +189,8 @@ class SlamSystem:
         self.frontend_cfg = FrontendConfig(
             blur_handling=cfg.blur_handling, threshold_policy=cfg.threshold, relative_ratio=cfg.threshold_ratio,
             relative_window=cfg.threshold_window, deblurrer=cfg.deblurrer, deblur_iterations=cfg.deblur_iterations,
-            deblur_model=cfg.deblur_model, exposure_fraction=self.exposure_fraction, device=cfg.device)
+            deblur_model=cfg.deblur_model, exposure_fraction=self.exposure_fraction, device=cfg.device,
+            success_test=cfg.success_test)
         self.router = Router(config=self.frontend_cfg, detector=detector)
         self.deblurrer = self.router.deblurrer
         self.detector = detector
@@ -199,6 +207,7 @@ class SlamSystem:
         self.wall_s = 0.0
         self._kf_due_since: int | None = None
         self._prev_track: tuple[int, Any] | None = None  # (record index, pyramid) of the last tracked frame
+        self._last_global_map_kf = -(10 ** 9)  # keyframe id of the last map adjustment over all keyframes
         self._init_global()
 
     # ------------------------------------------------------------------------------------------ set-up
@@ -223,19 +232,17 @@ class SlamSystem:
     def _last_poses(self, n: int) -> list[np.ndarray]:
         return [self.pose_of(r) for r in self.records[-n:]]
 
+    def is_heldout(self, k: int) -> bool:
+        """Frame ``k`` (position in the processed frames) is held out of mapping (``heldout_every``)."""
+        n = self.cfg.heldout_every
+        return bool(n) and k % n == n // 2
+
     def _predict(self) -> np.ndarray:
         """Constant-velocity prediction ``T_t = T_{t-1} (T_{t-2}⁻¹ T_{t-1})`` (identity motion with one pose)."""
         P = self._last_poses(2)
         if len(P) == 1:
             return P[0].copy()
         return extrapolate_pose(P[0], P[1], 2.0)
-
-    def _exposure(self, T_pred: np.ndarray):
-        """Exposure start/mid/end poses around the predicted mid-exposure pose, from the velocity between the last
-        estimate and the prediction (:func:`blurbench.slam.frontend.exposure_poses`)."""
-        from .frontend import exposure_poses
-
-        return exposure_poses(T_pred, self._last_poses(1)[-1], self.exposure_fraction)
 
     def _render(self, T_wc: np.ndarray):
         T_cw = torch.as_tensor(invert_T(T_wc), dtype=torch.float32, device=self.device)
@@ -254,8 +261,9 @@ class SlamSystem:
             return dec.deblurred
         return fr.rgb
 
-    def _track(self, fr: SlamFrame, image: np.ndarray, T_pred: np.ndarray) -> tuple[np.ndarray, Any, bool]:
-        """Pose estimate ``T_wc``, the last tracking result, and whether tracking succeeded.
+    def _track(self, fr: SlamFrame, image: np.ndarray, T_pred: np.ndarray, two_stage: bool = True
+               ) -> tuple[np.ndarray, Any, bool, Any]:
+        """Pose estimate ``T_wc``, the last tracking result, whether tracking succeeded, and the frame's pyramid.
 
         Two stages when ``track_previous`` is on and the previous frame was tracked: the frame is first aligned
         to the previous frame (a short baseline, so the constant-velocity guess lies well inside the basin of
@@ -273,7 +281,7 @@ class SlamSystem:
         cur = prepare_frame(image, fr.depth_m, self.K, tc.levels, self.device)
         T_init, f2f_ok = T_pred, False
         prev = self._prev_track
-        if (self.cfg.track_previous and prev is not None and prev[0] == len(self.records) - 1
+        if (two_stage and self.cfg.track_previous and prev is not None and prev[0] == len(self.records) - 1
                 and not self.records[-1].keyframe):
             T_prev = self.pose_of(self.records[-1])
             r0 = track(prev[1], cur, invert_T(T_prev) @ T_pred, tc)
@@ -299,7 +307,7 @@ class SlamSystem:
             if r2.ok:
                 T_wc = T_wc @ r2.T_ref_cur
                 res = r2
-        return T_wc, res, ok
+        return T_wc, res, ok, cur
 
     def _needs_keyframe(self, fr: SlamFrame, T_kf_cur: np.ndarray, overlap: float) -> bool:
         """Motion (translation, rotation) from the last keyframe, frame gap, or overlap below the threshold."""
@@ -380,7 +388,8 @@ class SlamSystem:
                                 information=self._edge_information(info), kind="odometry")
         with self.sw.time("mapping"):
             self._reclassify_keyframes()
-            self.mapper.optimize(self.gmap, self.keyframes[-c.mapping.window:])
+            self.mapper.optimize(self.gmap, self.keyframes[-c.mapping.window:],
+                                 iterations=self._keyframe_iterations(kf))
         self._sync_graph()
         with self.sw.time("loop"):
             if self.loop_detector is not None:
@@ -388,6 +397,17 @@ class SlamSystem:
         if c.global_every and kf_id > 0 and kf_id % c.global_every == 0:
             self._global_adjustment(c.global_iterations, "periodic")
         return kf
+
+    def _keyframe_iterations(self, kf: Keyframe) -> int:
+        """Mapping iterations for a new keyframe: ``mapping.iterations``, or with ``mapping.iterations_per_frame``
+        that many per frame since the previous keyframe, between ``mapping.iterations_min`` and
+        ``mapping.iterations`` (a mapper with a fixed budget per unit of time, as a real-time one: dense keyframes
+        each get less)."""
+        m = self.cfg.mapping
+        if not m.iterations_per_frame or len(self.keyframes) < 2:
+            return m.iterations
+        gap = max(1, kf.frame_index - self.keyframes[-2].frame_index)
+        return int(min(m.iterations, max(m.iterations_min, m.iterations_per_frame * gap)))
 
     @staticmethod
     def _edge_information(info: np.ndarray | None) -> np.ndarray:
@@ -415,7 +435,10 @@ class SlamSystem:
             self.loops.append({"query_kf": kf.kf_id, "candidate_kf": j, "inliers": int(res.num_inliers),
                                "method": res.method})
             log.info("loop closed: keyframe %d -> %d (%d inliers)", kf.kf_id, j, res.num_inliers)
-            self._global_adjustment(self.cfg.global_iterations, "loop")
+            # the pose graph runs at every loop; the map adjustment over all keyframes (the expensive part) at most
+            # once per global_min_gap keyframes: a revisit closes a loop at nearly every keyframe
+            recent = kf.kf_id - self._last_global_map_kf < self.cfg.global_min_gap
+            self._global_adjustment(0 if recent else self.cfg.global_iterations, "loop")
             break
 
     def _global_adjustment(self, iterations: int, why: str) -> None:
@@ -433,7 +456,9 @@ class SlamSystem:
                 self.gmap.apply_pose_corrections({k: corr[k] for k in range(len(self.keyframes))})
                 for k, kf in enumerate(self.keyframes):
                     kf.T_wc = after[k].copy()
-            self.mapper.optimize(self.gmap, self._global_window(), iterations=iterations)
+            if iterations > 0:
+                self.mapper.optimize(self.gmap, self._global_window(), iterations=iterations)
+                self._last_global_map_kf = len(self.keyframes) - 1
             self._sync_graph()
             log.debug("global adjustment (%s) over %d keyframes", why, len(self.keyframes))
 
@@ -477,6 +502,10 @@ class SlamSystem:
 
     # ------------------------------------------------------------------------------------------ main loop
     def step(self, k: int) -> FrameRecord:
+        """One frame: classify (detector), track, and for blurry frames estimate the exposure, deblur and test
+        (sharp / deblurred / failed), then the keyframe decision."""
+        from .frontend import PENDING, exposure_poses
+
         t0 = time.perf_counter()
         stage: dict[str, float] = {}
         frame = self.seq[self.indices[k]]
@@ -490,24 +519,39 @@ class SlamSystem:
                                dec.frame_class, dec.laplacian_ratio, True, True, None, None, True, kf.kf_id,
                                np.eye(4), time.perf_counter() - t0, {"total": time.perf_counter() - t0})
         T_pred = self._predict()
-        ex = self._exposure(T_pred)
+        T_prev = self._last_poses(1)[-1]
         ts = time.perf_counter()
-        dec = self.router.route(fr.rgb, None, fr.depth_m, K=self.K, exposure=ex)
+        dec = self.router.classify(fr.rgb)
         stage["route"] = time.perf_counter() - ts
         track_ok, tracked, res = False, False, None
         ts = time.perf_counter()
-        if dec.frame_class == "failed":
+        fraction = None
+        if dec.frame_class == "failed":  # the metric is undefined on the frame (a constant image): not tracked
             T_wc = T_pred
         else:
-            image = self._tracking_image(fr, dec)
-            T_wc, res, track_ok = self._track(fr, image, T_pred)
+            T_wc, res, track_ok, cur = self._track(fr, fr.rgb, T_pred)
             tracked = True
+            if dec.frame_class == PENDING:
+                fraction = self.exposure_fraction
+                if self.cfg.blur_aware_tracking and track_ok:
+                    T_wc, res, fraction = self._track_blur_aware(cur, T_wc, res, T_prev)
         stage["track"] = time.perf_counter() - ts
+        ex = exposure_poses(T_wc, T_prev, self.exposure_fraction if fraction is None else fraction)
+        if dec.frame_class == PENDING:
+            ts = time.perf_counter()
+            dec = self.router.restore(fr.rgb, dec, None, fr.depth_m, K=self.K, exposure=ex)
+            stage["route"] += time.perf_counter() - ts
+            if dec.frame_class == "failed" and self.cfg.failed_pose == "predicted":  # the paper's Algorithm 1
+                T_wc, res, tracked, track_ok = T_pred, None, False, False
+            elif dec.frame_class == "deblurred" and self.cfg.track_on == "deblurred" and dec.deblurred is not None:
+                ts = time.perf_counter()
+                T_wc, res, track_ok, _ = self._track(fr, dec.deblurred, T_wc, two_stage=False)
+                stage["track"] += time.perf_counter() - ts
         self.sw.add("track", stage["track"])
         self.sw.add("route", stage["route"])
         T_kf_cur = invert_T(self.keyframes[-1].T_wc) @ T_wc
         overlap = self._overlap(fr, T_kf_cur)
-        is_kf = self._needs_keyframe(fr, T_kf_cur, overlap)
+        is_kf = self._needs_keyframe(fr, T_kf_cur, overlap) and not self.is_heldout(k)
         if is_kf and self._postpone_keyframe(fr, overlap, dec.frame_class):
             is_kf = False
         ts = time.perf_counter()
@@ -523,7 +567,24 @@ class SlamSystem:
         return FrameRecord(k, fr.timestamp_s, fr.name, dec.score, dec.sharpness, dec.threshold, dec.frame_class,
                            dec.laplacian_ratio, tracked, track_ok,
                            None if res is None else _photometric_rms(res),
-                           None if res is None else float(res.inlier_ratio), is_kf, ref, T_rel, total, stage)
+                           None if res is None else float(res.inlier_ratio), is_kf, ref, T_rel, total, stage,
+                           fraction)
+
+    def _track_blur_aware(self, cur, T_wc: np.ndarray, res, T_prev: np.ndarray):
+        """:func:`blurbench.slam.exposure.track_blur_aware` against the last keyframe, with the velocity from the
+        previous pose to the tracked one. Returns ``(T_wc, result, exposure_fraction)``."""
+        from .exposure import track_blur_aware, twist_between
+        from .tracking import prepare_frame
+
+        kf = self.keyframes[-1]
+        kfr = self.kf_frames[kf.kf_id]
+        tc = self.cfg.tracking
+        if kfr.pyramid is None:
+            kfr.pyramid = prepare_frame(kfr.track_image, kfr.depth_m, self.K, tc.levels, self.device)
+        T_ref_cur, r, f = track_blur_aware(kfr.pyramid, kfr.track_image, kfr.depth_m, cur, self.K,
+                                           invert_T(kf.T_wc) @ T_wc, res, twist_between(T_prev, T_wc),
+                                           self.cfg.exposure_candidates, tc)
+        return kf.T_wc @ T_ref_cur, r, f
 
     def run(self, resume: bool = False) -> SlamResult:
         from ..progress import progress_counter
@@ -601,7 +662,7 @@ class SlamSystem:
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(["index", "timestamp_s", "name", "detector_score", "sharpness", "threshold", "class",
                     "laplacian_ratio", "tracked", "track_ok", "track_residual", "inlier_ratio", "keyframe",
-                    "ref_keyframe", "time_s", "route_s", "track_s", "keyframe_s"])
+                    "ref_keyframe", "time_s", "route_s", "track_s", "keyframe_s", "exposure_fraction"])
 
         def f(v, nd=6):
             return "" if v is None or (isinstance(v, float) and not math.isfinite(v)) else round(float(v), nd)
@@ -610,7 +671,8 @@ class SlamSystem:
             w.writerow([r.index, f"{r.timestamp_s:.6f}", r.name, f(r.detector_score), f(r.sharpness),
                         f(r.threshold), r.frame_class, f(r.laplacian_ratio), int(r.tracked), int(r.track_ok),
                         f(r.track_residual), f(r.inlier_ratio), int(r.keyframe), r.ref_kf, f(r.time_s, 4),
-                        f(r.stage_s.get("route"), 4), f(r.stage_s.get("track"), 4), f(r.stage_s.get("keyframe"), 4)])
+                        f(r.stage_s.get("route"), 4), f(r.stage_s.get("track"), 4), f(r.stage_s.get("keyframe"), 4),
+                        f(r.exposure_fraction, 4)])
         write_text_atomic(self.out / "frames.csv", buf.getvalue())
 
     def _write_renders(self) -> dict[str, Path] | None:
@@ -628,7 +690,32 @@ class SlamSystem:
             if fr is not None and fr.sharp is not None:
                 write_image(gdir / f"{name}.png", fr.sharp)
                 has_gt = True
-        return {"renders": rdir, "gt": gdir} if has_gt else None
+        out = {"renders": rdir, "gt": gdir} if has_gt else {}
+        held = self._write_heldout_renders()
+        if held:
+            out.update(held)
+        return out or None
+
+    def _write_heldout_renders(self) -> dict[str, Path] | None:
+        """``renders_heldout/<frame>.png``: the map (raw colours, no exposure) at the estimated pose of every held-out
+        frame that has a sharp ground truth, and ``renders_heldout_gt/`` that ground truth."""
+        if not self.cfg.heldout_every:
+            return None
+        rdir, gdir = self.out / "renders_heldout", self.out / "renders_heldout_gt"
+        n = 0
+        for rec in self.records:
+            if not self.is_heldout(rec.index):
+                continue
+            frame = self.seq[self.indices[rec.index]]
+            if not frame.has_sharp:
+                continue
+            fr = self.loader.load(frame, self.indices[rec.index])
+            out = self._render(self.pose_of(rec))
+            name = f"{rec.index:06d}"
+            write_image(rdir / f"{name}.png", (out.rgb.clamp(0, 1) * 255).round().byte().cpu().numpy())
+            write_image(gdir / f"{name}.png", fr.sharp)
+            n += 1
+        return {"heldout": rdir, "heldout_gt": gdir} if n else None
 
     def _evaluate(self, renders) -> dict[str, Any] | None:
         from ..evaluation.run import EvalConfig, evaluate, write_results
@@ -646,18 +733,46 @@ class SlamSystem:
             write_tum_trajectory(ev / "groundtruth.txt", ts, np.stack([g for g in gt_T if g is not None]))
             gt_path = ev / "groundtruth.txt"
         cfg = EvalConfig(alignment="se3", max_diff_s=0.005, exposure_compensation=True)
+        kf_renders = renders is not None and "renders" in renders
+        if gt_path is None and not kf_renders:
+            return None
         res = evaluate(self.out / "trajectory.txt" if gt_path else None, gt_path, cfg,
-                       renders=renders["renders"] if renders else None, gt_images=renders["gt"] if renders else None,
+                       renders=renders["renders"] if kf_renders else None,
+                       gt_images=renders["gt"] if kf_renders else None,
                        keyframes=self.out / "keyframes.txt" if gt_path and len(self.keyframes) >= 3 else None)
+        if renders is not None and "heldout" in renders:
+            res["heldout"] = self._score_heldout(renders["heldout"], renders["heldout_gt"])
         res["contract"]["frame_subset"] = ("all frames; keyframes block: keyframe poses only" if gt_path else
                                            "keyframe renders only")
         res["contract"]["resolution"] = f"{self.cfg.width}x{self.cfg.height}"
         res["contract"]["device"] = str(self.device)
         res["contract"]["ground_truth_pose"] = "mid-exposure pose of each frame (the sequence's T_wc)"
+        from ..datasets.base import data_kind
+
+        res["contract"]["data_kind"] = data_kind(self.seq)
+        res["contract"]["system"] = "blurbench slam"
+        if "heldout" in res:
+            res["contract"]["heldout"] = (f"every {self.cfg.heldout_every}th frame (k mod {self.cfg.heldout_every} = "
+                                          f"{self.cfg.heldout_every // 2}) is never a keyframe; the map is rendered at "
+                                          "its estimated pose and scored against the sharp ground truth, with a "
+                                          "per-image affine exposure fit (psnr_db, ssim) and without (*_raw)")
         write_results(res, self.out)
         import json
 
         return json.loads((self.out / "metrics.json").read_text())
+
+    @staticmethod
+    def _score_heldout(renders: Path, gt: Path) -> dict[str, Any]:
+        """Held-out views with and without a per-image exposure fit (``metrics.json`` ``heldout`` block)."""
+        from ..evaluation.images import evaluate_folders
+
+        fit = evaluate_folders(renders, gt, exposure_compensation=True)
+        raw = evaluate_folders(renders, gt, exposure_compensation=False)
+        return {"count": fit["count"], "psnr_db": fit["mean"].get("psnr_db"), "ssim": fit["mean"].get("ssim"),
+                "lpips": fit["mean"].get("lpips"), "psnr_raw_db": raw["mean"].get("psnr_db"),
+                "ssim_raw": raw["mean"].get("ssim"),
+                "per_image": [{"name": r.get("name"), "psnr_db": r.get("psnr_db"), "psnr_raw_db": q.get("psnr_db")}
+                              for r, q in zip(fit["rows"], raw["rows"])]}
 
     def _write_runtime(self, partial: bool) -> None:
         counts: dict[str, int] = {}
@@ -702,6 +817,7 @@ class SlamSystem:
             "edges": [(e.i, e.j, e.T_i_j, e.information, e.kind) for e in self.graph.edges],
             "stage_s": self.sw.totals, "mapping_iterations": self.mapper.iterations_done,
             "router": self.router.state_dict() if hasattr(self.router, "state_dict") else None,
+            "last_global_map_kf": self._last_global_map_kf,
         }
         with atomic_path(self.out / CHECKPOINT) as tmp:
             torch.save(state, tmp)
@@ -720,6 +836,7 @@ class SlamSystem:
         self.loops = state["loops"]
         self.sw.totals = dict(state["stage_s"])
         self.mapper.iterations_done = int(state["mapping_iterations"])
+        self._last_global_map_kf = int(state.get("last_global_map_kf", -(10 ** 9)))
         if state.get("router") is not None and hasattr(self.router, "load_state_dict"):
             self.router.load_state_dict(state["router"])
         self.keyframes, self.kf_frames = [], {}

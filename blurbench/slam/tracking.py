@@ -69,7 +69,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..color import srgb8_to_linear
+from ..color import LUMA_WEIGHTS, srgb8_to_linear
 from ..errors import BlurbenchError, ConfigError, DataFormatError
 from ..geometry import extrapolate_pose, invert_T, make_T, nearest_rotation, rotation_angle_deg, se3_exp
 
@@ -77,7 +77,6 @@ log = logging.getLogger(__name__)
 
 DEPTH_BLOCK_MAX_SPREAD = 0.1  # a 2×2 depth block whose valid values spread by more than 10 % of their mean is a depth edge
 DEPTH_EDGE_MAX_STEP = 0.1  # neighbouring depths differing by more than 10 % of the depth: no depth residual there
-LUMA_WEIGHTS = (0.2126, 0.7152, 0.0722)  # Rec. 709 / sRGB primaries, applied to linear light
 KERNELS = ("huber", "student_t")
 _MAD_TO_SIGMA = 1.4826  # σ of a Gaussian from its median absolute deviation
 
