@@ -65,22 +65,31 @@ def _reader_options(args: argparse.Namespace) -> dict[str, Any]:
     return opts
 
 
-def _add_dataclass_options(p: argparse.ArgumentParser, cls: type, group_title: str) -> None:
-    """One option per dataclass field: ``--field-name``, typed, with the field's help and default."""
+def _add_dataclass_options(p: argparse.ArgumentParser, cls: type, group_title: str, prefix: str = "",
+                           flag_sections: tuple[str, ...] = ()) -> None:
+    """One option per dataclass field: ``--field-name``, typed, with the field's help and default. Nested sections
+    are set with ``--set section.option=value`` or a config file; those named in ``flag_sections`` get flags too,
+    ``--section-field-name`` in a group of their own."""
     g = p.add_argument_group(group_title)
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         if dataclasses.is_dataclass(hints[f.name]):
-            continue  # nested sections are set with --set section.option=value or a config file
-        flag = "--" + f.name.replace("_", "-")
+            if f.name in flag_sections:
+                _add_dataclass_options(p, hints[f.name], f"{f.name} options ({f.metadata.get('help', '')})",
+                                       prefix=f"{prefix}{f.name}.")
+            continue
+        flag = "--" + (prefix + f.name).replace(".", "-").replace("_", "-")
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-        shown = ",".join(default) if isinstance(default, tuple) else default
-        text = f"{f.metadata.get('help', '')} (default: {shown})"
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+        if default is None and prefix:
+            shown = "from the preset"
+        text = f"{f.metadata.get('help', '')} (default: {shown})".replace("%", "%%")
         tp = hints[f.name]
-        if tp is bool:
-            g.add_argument(flag, dest=f"cfg_{f.name}", action=argparse.BooleanOptionalAction, default=None, help=text)
+        dest = f"cfg_{prefix}{f.name}"
+        if tp is bool or tp == (bool | None):
+            g.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=None, help=text)
         else:
-            g.add_argument(flag, dest=f"cfg_{f.name}", default=None, metavar=f.name.upper(), help=text)
+            g.add_argument(flag, dest=dest, default=None, metavar=f.name.upper(), help=text)
 
 
 def _explicit_fields(args: argparse.Namespace) -> dict[str, Any]:
@@ -119,7 +128,8 @@ def cmd_slam(args: argparse.Namespace) -> int:
         opts["fmt"] = args.fmt
     name = str(args.seq)
     out = Path(args.out) if args.out else Path("out") / f"slam-{Path(name).name.replace(':', '_')}"
-    demo = DemoInput(frames=args.demo_frames, blur=args.demo_blur, seed=cfg.seed)
+    demo = DemoInput(frames=args.demo_frames, fps=args.demo_fps, blur=args.demo_blur, exposure_s=args.demo_exposure_s,
+                     sensor=args.demo_sensor, seed=cfg.seed)
     seq = open_slam_input(name, out, cfg.width, cfg.height, demo, data_root=args.data_root,
                           progress=not args.quiet, **opts)
     log.info("SLAM on %s (%d frames, %s) -> %s", seq.name, len(seq), seq.format, out)
@@ -203,6 +213,15 @@ def cmd_report(args: argparse.Namespace) -> int:
     from .io import write_json_atomic
 
     folders = list(args.results)
+    spread_path = Path(args.spread)
+    if args.measure_spread:
+        if not args.suite:
+            raise BlurbenchError("--measure-spread needs --suite FILE (its slam jobs are rerun with several seeds)")
+        spread = rep.measure_spread(args.suite, Path(args.work) / "spread", args.measure_spread,
+                                    shared_data=args.shared_data, progress=not args.quiet)
+        write_json_atomic(spread_path, {"schema": "blurbench.spread.v1", "seeds": args.measure_spread,
+                                        "suite": str(args.suite), "entries": spread})
+        print(f"run-to-run spread of {len(spread)} entries over {args.measure_spread} seeds: {spread_path}")
     if args.suite:
         work = Path(args.work)
         rep.run_suite(args.suite, work, shared_data=args.shared_data, progress=not args.quiet)
@@ -216,8 +235,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     print(f"leaderboard: {md} and {page} ({len(entries)} entries)")
     baseline = Path(args.baseline)
     if args.update_baseline:
-        write_json_atomic(baseline, rep.make_baseline(entries))
-        print(f"baseline written: {baseline}")
+        spread = json.loads(spread_path.read_text())["entries"] if spread_path.is_file() else None
+        write_json_atomic(baseline, rep.make_baseline(entries, spread))
+        print(f"baseline written: {baseline}" + (f" (relative tolerances from {spread_path})" if spread else
+                                                  " (no spread measured: default relative tolerances)"))
     if args.check:
         if not baseline.is_file():
             raise BlurbenchError(f"--check: no baseline at {baseline} (create it with --update-baseline)")
@@ -342,11 +363,26 @@ def cmd_bench_raster(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_slam(args: argparse.Namespace) -> int:
-    from .slam.bench import bench_slam
+    from .slam.bench import SUITES, bench_slam, format_table
 
-    rows = bench_slam(shared_data=args.shared_data, demo_frames=args.demo_frames, kitchen_frames=args.kitchen_frames,
-                      work=args.work, quick=args.quick, threads=args.threads)
-    print(json.dumps({"bench": "slam", "rows": rows}, indent=2))
+    suites = tuple(SUITES) if args.suite == "all" else (args.suite,)
+    frames: dict[str, int | None] = {}
+    if args.kitchen_frames is not None:
+        frames["kitchen"] = args.kitchen_frames
+    if args.demo_frames is not None:
+        frames["demo"] = args.demo_frames
+    seeds = args.seeds
+    rows = tuple(r.strip() for r in args.rows.split(",")) if args.rows else None
+    if args.quick:  # a smoke run: one seed, short inputs, three rows, nothing written to reports/
+        seeds, rows = 1, rows or ("default", "off", "opencv")
+        frames = {"kitchen": frames.get("kitchen", 30), "demo": frames.get("demo", 30)}
+    out_dir = args.out
+    report = bench_slam(suites, seeds=seeds, rows=rows, frames=frames, shared_data=args.shared_data, work=args.work,
+                        threads=args.threads, out_dir=out_dir, write=not args.quick,
+                        progress=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)))
+    for payload in report.values():
+        print(format_table(payload))
+        print()
     return 0
 
 
@@ -392,7 +428,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", default=None, metavar="FILE", help="YAML or TOML file of options (field names as below)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override any option (repeatable; wins over "
                                                                        "--config and flags)")
-    _add_dataclass_options(s, SynthConfig, "synthesis options")
+    _add_dataclass_options(s, SynthConfig, "synthesis options", flag_sections=("sensor",))
     s.set_defaults(func=cmd_synthesize)
 
     e = sub.add_parser("eval", help="score a trajectory (ATE, RPE) and optionally renderings (PSNR, SSIM, LPIPS)",
@@ -448,6 +484,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="reports", metavar="DIR", help="where the leaderboard goes (default: reports)")
     r.add_argument("--baseline", default="reports/baseline.json", metavar="FILE",
                    help="tracked figures with tolerances (default: reports/baseline.json)")
+    r.add_argument("--measure-spread", type=int, default=0, metavar="N",
+                   help="first rerun the suite's slam jobs with N seeds and write their run-to-run spread to --spread "
+                        "(what --update-baseline sets the relative tolerances from)")
+    r.add_argument("--spread", default="reports/spread.json", metavar="FILE",
+                   help="run-to-run spread per entry and figure (default: reports/spread.json)")
     r.add_argument("--check", action="store_true", help="exit 1 when a tracked figure regresses beyond its tolerance")
     r.add_argument("--update-baseline", action="store_true", help="write the current figures as the new baseline")
     r.add_argument("--print", action="store_true", help="print the Markdown leaderboard")
@@ -499,6 +540,8 @@ def build_parser() -> argparse.ArgumentParser:
     rk.add_argument("--no-cache", action="store_true", help="do not use the score cache")
     rk.set_defaults(func=cmd_rank_metrics)
 
+    from .slam.inputs import DemoInput
+
     sl = sub.add_parser("slam", help="blur-aware RGB-D SLAM with a 3D Gaussian map (tracking, routing, mapping, "
                                      "loops) and its evaluation",
                         description="Route every frame (sharp / deblurred / failed) with the blur detector, track "
@@ -516,11 +559,21 @@ def build_parser() -> argparse.ArgumentParser:
                     help="where named sequences live (default: $BLURBENCH_DATA, else ~/.cache/blurbench)")
     sl.add_argument("--max-diff", type=float, default=None, metavar="S",
                     help="TUM: maximum colour/depth timestamp difference for association, seconds (default: 0.02)")
-    sl.add_argument("--demo-frames", type=int, default=90, metavar="N", help="demo: frames along the fr1_desk path "
-                                                                             "(30 Hz; default: 90)")
-    sl.add_argument("--demo-blur", default="mixed", choices=("mixed", "motion", "none"),
-                    help="demo: blur synthesized on the fly: mixed (random exposure per frame), motion (full-interval "
-                         "exposure) or none (default: mixed)")
+    demo_defaults = DemoInput()
+    sl.add_argument("--demo-frames", type=int, default=demo_defaults.frames, metavar="N",
+                    help="demo: frames along the fr1_desk path (default: all, the whole 23 s path, which revisits "
+                         "the desk)")
+    sl.add_argument("--demo-fps", type=float, default=demo_defaults.fps, metavar="HZ",
+                    help=f"demo: frame rate in Hz (default: {demo_defaults.fps:g})")
+    sl.add_argument("--demo-blur", default=demo_defaults.blur, choices=("mixed", "motion", "none"),
+                    help="demo: blur synthesized on the fly: mixed (exposure uniform in [0, --demo-exposure-s] per "
+                         "frame), motion (every frame exposed --demo-exposure-s) or none (default: mixed)")
+    sl.add_argument("--demo-exposure-s", type=float, default=demo_defaults.exposure_s, metavar="S",
+                    help=f"demo: the longest exposure in seconds (default: {demo_defaults.exposure_s:.4f})")
+    sl.add_argument("--demo-sensor", default=demo_defaults.sensor, choices=("kinect", "none"),
+                    help="demo: sensor model (blurbench.synth.sensor): kinect (depth noise, quantisation, range, "
+                         "shadows, dropouts, vignetting, gamma response, auto-exposure) or none (ideal) "
+                         f"(default: {demo_defaults.sensor})")
     sl.add_argument("--out", default=None, metavar="DIR", help="output folder (default: out/slam-<seq>)")
     sl.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out (same options)")
     sl.add_argument("--config", default=None, metavar="FILE", help="YAML or TOML file of options; nested sections "
@@ -593,17 +646,29 @@ def build_parser() -> argparse.ArgumentParser:
                     help="skip the mapping-iterations/s measurement (render + 0.8 L1 + 0.2 (1-SSIM) + depth L1 + "
                          "backward + Adam, on the largest size with the second N; default: measured)")
     br.set_defaults(func=cmd_bench_raster)
-    bsl = bsub.add_parser("slam", help="SLAM targets side by side: demo with mixed blur (ours, fixed vs relative "
-                                       "threshold, --blur-handling off/all, OpenCV odometry) and 7-Scenes redkitchen "
-                                       "(ours vs OpenCV); ATE, PSNR, frames/s, peak memory (JSON rows)")
+    bsl = bsub.add_parser("slam", help="the SLAM benchmark suites: every configuration on the same frames over "
+                                       "several seeds, mean ± spread (writes reports/bench/slam-<suite>.json)",
+                          description="Suites: kitchen (semi-synthetic: real 7-Scenes frames with bursts of "
+                                      "synthesized blur at 10 Hz) and demo (synthetic: the embedded scene along the "
+                                      "whole fr1_desk path with the Kinect-like sensor). Rows: default, ablations, "
+                                      "the sharp-input control, OpenCV's RGB-D odometry. Finished runs in --work are "
+                                      "reused, so an interrupted benchmark resumes.")
+    _add_common(bsl)
+    bsl.add_argument("--suite", default="all", choices=("all", "kitchen", "demo"), help="which suite (default: all)")
+    bsl.add_argument("--seeds", type=int, default=3, help="seeds per row (default: 3)")
+    bsl.add_argument("--rows", default=None, metavar="A,B,...", help="only these rows (default: every row)")
     bsl.add_argument("--shared-data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
                      metavar="DIR", help="folder holding 7scenes_redkitchen/ (default: ../shared/data beside the "
-                                         "checkout; skipped when absent)")
-    bsl.add_argument("--demo-frames", type=int, default=90, help="demo frames (default: 90)")
-    bsl.add_argument("--kitchen-frames", type=int, default=500, help="redkitchen frames (default: 500)")
-    bsl.add_argument("--work", default=None, metavar="DIR", help="where the runs write (default: a temporary folder)")
-    bsl.add_argument("--threads", type=int, default=None, help="torch threads per run (default: torch's default)")
-    bsl.add_argument("--quick", action="store_true", help="30 frames each: a smoke run, not the targets")
+                                         "checkout)")
+    bsl.add_argument("--kitchen-frames", type=int, default=None,
+                     help="kitchen: output frames (default: 103, real frames 130-439 at stride 3)")
+    bsl.add_argument("--demo-frames", type=int, default=None, help="demo: frames (default: the whole path)")
+    bsl.add_argument("--work", default="out/bench-slam", metavar="DIR",
+                     help="where inputs and runs are kept; finished runs are reused (default: out/bench-slam)")
+    bsl.add_argument("--out", default=None, metavar="DIR", help="where the artefacts go (default: reports/bench)")
+    bsl.add_argument("--threads", type=int, default=2, help="torch threads per run (default: 2)")
+    bsl.add_argument("--quick", action="store_true",
+                     help="smoke run: 1 seed, 30 frames, rows default/off/opencv; writes no artefact")
     bsl.set_defaults(func=cmd_bench_slam)
     bm = bsub.add_parser("metrics", help="time per metric and for the whole offline panel on a 640x480 photograph, "
                                          "beside the reference implementations")

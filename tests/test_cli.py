@@ -39,6 +39,37 @@ def test_every_command_has_help_with_defaults(capsys):
     assert "seconds" in text and "metres" in text and "millimetres" in text
 
 
+def _all_commands(parser, prefix=()):
+    """Every command path of the parser (sub-commands of sub-commands included)."""
+    import argparse
+
+    for a in parser._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            for name, sub in a.choices.items():
+                yield (*prefix, name)
+                yield from _all_commands(sub, (*prefix, name))
+
+
+def test_every_command_and_subcommand_prints_help(capsys):
+    cmds = list(_all_commands(build_parser()))
+    assert ("slam",) in cmds and ("bench", "slam") in cmds and ("report",) in cmds and len(cmds) >= 20
+    for cmd in cmds:
+        with pytest.raises(SystemExit) as e:
+            main([*cmd, "--help"])
+        assert e.value.code == 0, cmd
+        out = capsys.readouterr().out
+        assert out.startswith("usage: blurbench " + " ".join(cmd)), cmd
+
+
+def test_synthesize_help_lists_the_sensor_model(capsys):
+    with pytest.raises(SystemExit):
+        main(["synthesize", "--help"])
+    text = capsys.readouterr().out
+    for opt in ("--sensor-preset", "--sensor-depth-noise", "--sensor-depth-quantisation", "--sensor-vignetting",
+                "--sensor-auto-exposure", "--sensor-depth-integration", "--burst-phase"):
+        assert opt in text, opt
+
+
 def test_synthesize_demo_end_to_end(tmp_path):
     out = tmp_path / "demo"
     r = run_cli("-q", "synthesize", "--seq", "demo", "--width", "80", "--height", "60", "--num-frames", "3",

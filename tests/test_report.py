@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 
+import pytest
 import yaml
 
 from blurbench.cli import main
@@ -35,6 +36,9 @@ def test_suite_leaderboard_and_baseline(tmp_path, tum_groundtruth_dir, capsys):
     md = (site / "leaderboard.md").read_text()
     assert "tum/fr1_xyz-rgbdslam" in md and "synth/demo" in md
     assert "reported by the authors, not measured here" in md and "0.336" in md  # paper figures, labelled
+    assert "mean over 19 sequences" in md  # Table ate_mean: TUM ATE is the mean over 19 sequences
+    assert "## Trajectories — data of unspecified kind" in md  # an eval job without data_kind
+    assert "## Renderings — synthetic data" in md
     assert "ATE RMSE (mm)" in md and "| 13.470 |" in md  # rgbdslam on fr1_xyz: 0.013470 m, in millimetres
     page = (site / "index.html").read_text()
     assert "data:image/png;base64," in page and not re.search(r"(src|href)=['\"]https?://", page)
@@ -62,11 +66,58 @@ def test_check_baseline_directions():
     assert len(rep.check_baseline(e, worse)) == 1
 
 
+def test_relative_tolerances_equal_figures_and_the_study_gate():
+    e = [rep.Entry("slam/x", None, {"ate_rmse_m": 0.0104}),
+         rep.Entry("study/s", None, rep.ranking_metrics([
+             {"metric": "lapv", "consistency": "3.3", "accuracy": "100"},
+             {"metric": "s3", "consistency": "1.5", "accuracy": "98"}]))]
+    # relative: 0.0104 against 0.010 is 4 % worse: fails at rel 0.01, passes at rel 0.05 (the absolute floor is 1e-4)
+    assert rep.check_baseline(e[:1], {"slam/x": {"ate_rmse_m": {"value": 0.010, "tol": 1e-4, "rel": 0.01,
+                                                                "better": "lower"}}})
+    assert not rep.check_baseline(e[:1], {"slam/x": {"ate_rmse_m": {"value": 0.010, "tol": 1e-4, "rel": 0.05,
+                                                                    "better": "lower"}}})
+    base = rep.make_baseline(e, spread={"slam/x": {"ate_rmse_m": {"spread": 0.001, "n": 3}}})
+    assert base["slam/x"]["ate_rmse_m"]["rel"] == pytest.approx(3 * 0.001 / 0.0104, abs=1e-4)
+    assert base["study/s"]["winner"] == {"value": "lapv", "better": "equal"}
+    assert set(base["study/s"]) == {"winner", "consistency:lapv", "accuracy:lapv", "consistency:s3", "accuracy:s3"}
+    assert rep.check_baseline(e, base) == []
+    swapped = [e[0], rep.Entry("study/s", None, rep.ranking_metrics([
+        {"metric": "lapv", "consistency": "1.0", "accuracy": "90"},
+        {"metric": "s3", "consistency": "1.5", "accuracy": "98"}]))]
+    problems = rep.check_baseline(swapped, base)
+    assert any("winner" in p and "must not change" in p for p in problems)
+    assert any("consistency:lapv" in p for p in problems) and any("accuracy:lapv" in p for p in problems)
+    # without a measured spread, run entries get the default relative tolerance
+    assert rep.make_baseline(e[:1])["slam/x"]["ate_rmse_m"]["rel"] == rep.RUN_REL["ate_rmse_m"]
+
+
+def test_leaderboard_keeps_data_kinds_apart():
+    def ent(name, ate, kind, system=None):
+        c = {"data_kind": kind}
+        if system:
+            c["system"] = system
+        return rep.Entry(name, None, {"ate_rmse_m": ate, "alignment": "se3", "num_associated": 10, "contract": c})
+
+    md = rep.leaderboard_markdown([ent("slam/demo", 1e-5, "synthetic", "blurbench slam"),
+                                   ent("tum/orb", 0.008, "real"), ent("slam/kitchen", 0.01, "semi-synthetic",
+                                                                      "blurbench slam")])
+    real = md.index("## Trajectories — real data")
+    semi = md.index("## Trajectories — semi-synthetic")
+    synth = md.index("## Trajectories — synthetic")
+    assert real < semi < synth
+    assert "tum/orb" in md[real:semi] and "slam/demo" in md[synth:] and "slam/demo" not in md[real:synth]
+    assert "| tum/orb | external estimate |" in md and "| slam/demo | blurbench slam |" in md
+
+
 def test_committed_baseline_matches_committed_suite():
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
     suite = yaml.safe_load((root / "reports" / "suite.yaml").read_text())
     base = json.loads((root / "reports" / "baseline.json").read_text())
-    scored = {j["name"] for j in suite["jobs"] if j["kind"] in ("eval", "synthesize", "slam")}
-    assert scored == set(base)  # every scored job is tracked; rank jobs add tables, not tracked figures
+    scored = {j["name"] for j in suite["jobs"] if j["kind"] in ("eval", "synthesize", "slam", "rank")}
+    assert scored == set(base)  # every job is tracked (a rank job by its winner and top-5 figures)
+    for name, figs in base.items():
+        if name.startswith("slam/"):  # run entries: tolerances relative to the value, set from the measured spread
+            assert all(f.get("rel", 0) > 0 for f in figs.values() if f["better"] != "equal"), name
+            assert all("spread" in f for k, f in figs.items() if k in ("ate_rmse_m", "psnr_db")), name

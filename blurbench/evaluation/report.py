@@ -6,8 +6,16 @@ recursively under the given folders, and ``ranking.csv`` files of ``blurbench ra
 (``reports/suite.yaml``) lists jobs that produce such results from data at hand — evaluations of trajectory
 files and blur synthesis on the embedded demo scene — so CI can rebuild the leaderboard from scratch.
 
-Baseline (``reports/baseline.json``): ``{entry: {metric: {"value": v, "tol": t, "better": "lower"|"higher"}}}``.
-A figure regresses when it is worse than its baseline value by more than ``tol`` (absolute).
+Baseline (``reports/baseline.json``): ``{entry: {metric: {"value": v, "tol": t, "rel": r, "better": "lower" |
+"higher" | "equal"}}}``. A figure regresses when it is worse than its baseline value by more than
+``max(tol, rel · |value|)``; an ``equal`` figure (the study's winning metric) regresses when it changes. For entries
+made by running a system (``slam/...``) ``rel`` comes from the measured run-to-run spread: ``blurbench report
+--suite ... --measure-spread N`` reruns those jobs with N seeds and writes the per-figure standard deviation
+(``reports/spread.json``), and ``--update-baseline`` sets ``rel = max(REL_FLOOR, K_SPREAD · spread / |value|)``.
+
+Data kinds: every entry is ``synthetic`` (a rendered scene), ``semi-synthetic`` (real frames, synthesized blur),
+``real`` or ``unspecified`` (from the suite job's ``data_kind``, else the result's contract); the leaderboard has one
+table per kind and never ranks one kind against another.
 """
 
 from __future__ import annotations
@@ -31,8 +39,10 @@ log = logging.getLogger(__name__)
 
 # BRIEF §5 / the paper's tables: reference figures, shown beside ours and labelled as the paper's.
 PAPER_REFERENCE: list[dict[str, Any]] = [
-    {"benchmark": "TUM RGB-D (avg of fr1_desk, fr2_xyz, fr3_office)", "metric": "ATE RMSE (m)", "unblur_slam": 0.336,
-     "other": "Droid-SLAM 0.380"},
+    {"benchmark": "TUM RGB-D (mean over 19 sequences, Table ate_mean)", "metric": "ATE RMSE (m)",
+     "unblur_slam": 0.336, "other": "Droid-SLAM 0.380, Real_J 0.400, Ours* 0.352"},
+    {"benchmark": "MCD (mean over 57 sequences, Table ate_mean)", "metric": "ATE RMSE (m)", "unblur_slam": 0.128,
+     "other": "Droid-SLAM 0.138"},
     {"benchmark": "TUM fr1_desk", "metric": "PSNR (dB)", "unblur_slam": 28.03, "other": "I2-SLAM 27.23"},
     {"benchmark": "TUM fr2_xyz", "metric": "PSNR (dB)", "unblur_slam": 31.14, "other": "I2-SLAM 32.06"},
     {"benchmark": "TUM fr3_office", "metric": "PSNR (dB)", "unblur_slam": 29.22, "other": "I2-SLAM 28.91"},
@@ -47,13 +57,27 @@ PAPER_REFERENCE: list[dict[str, Any]] = [
 ]
 
 TRACKED = {"ate_rmse_m": "lower", "rpe_trans_rmse_m": "lower", "rpe_rot_rmse_deg": "lower", "psnr_db": "higher",
-           "ssim": "higher", "num_associated": "higher"}
+           "ssim": "higher", "num_associated": "higher", "heldout_psnr_db": "higher", "heldout_ssim": "higher"}
 DEFAULT_TOL = {"ate_rmse_m": 1e-6, "rpe_trans_rmse_m": 1e-6, "rpe_rot_rmse_deg": 1e-4, "psnr_db": 0.05,
-               "ssim": 1e-3, "num_associated": 0}
-RUN_TOL = {"ate_rmse_m": 3e-3, "rpe_trans_rmse_m": 3e-3, "rpe_rot_rmse_deg": 0.3, "psnr_db": 0.5, "ssim": 0.01,
-           "num_associated": 0}
-"""Tolerances of entries produced by running a system (``slam/...``): optimisation results move slightly with
-thread counts and floating-point summation order, unlike the exact evaluations above."""
+               "ssim": 1e-3, "num_associated": 0, "heldout_psnr_db": 0.05, "heldout_ssim": 1e-3}
+"""Absolute tolerances of exact evaluations (the same inputs give the same figures to rounding)."""
+RUN_TOL = {"ate_rmse_m": 1e-4, "rpe_trans_rmse_m": 1e-4, "rpe_rot_rmse_deg": 0.01, "psnr_db": 0.1, "ssim": 2e-3,
+           "num_associated": 0, "heldout_psnr_db": 0.1, "heldout_ssim": 2e-3}
+"""Absolute floors of entries produced by running a system (``slam/...``); the relative part comes from the measured
+spread (:data:`K_SPREAD`, :data:`REL_FLOOR`), else :data:`RUN_REL`."""
+RUN_REL = {"ate_rmse_m": 0.25, "rpe_trans_rmse_m": 0.25, "rpe_rot_rmse_deg": 0.25, "psnr_db": 0.02, "ssim": 0.02,
+           "num_associated": 0.0, "heldout_psnr_db": 0.02, "heldout_ssim": 0.02}
+"""Relative tolerances of run entries when no spread has been measured."""
+K_SPREAD = 3.0
+"""A run figure may move by this many run-to-run standard deviations."""
+REL_FLOOR = 0.01
+"""The smallest relative tolerance of a run figure (1 %): optimisation results move with thread counts and summation
+order even for one seed."""
+RANKING_TOP = 5
+"""The study gate tracks the top-5 metrics' consistency and accuracy, and the winner."""
+RANKING_TOL = {"consistency": (0.01, 0.02), "accuracy": (0.5, 0.0)}
+"""(absolute, relative) tolerances of the ranking figures: consistency within 1 % (deterministic scoring), accuracy
+within half a pair-percent."""
 
 
 @dataclass
@@ -84,9 +108,39 @@ def collect(folders: list[str | Path]) -> list[Entry]:
                 rows = list(csv.DictReader(f))
             rel = str(rc.parent.relative_to(root))
             plots = [rc.parent / n for n in ("consistency.png", "roc.png") if (rc.parent / n).is_file()]
-            entries.append(Entry(rel if rel != "." else rc.parent.name, rc.parent, {"kind": "ranking", "ranking": rows},
-                                 plots))
+            entries.append(Entry(rel if rel != "." else rc.parent.name, rc.parent, ranking_metrics(rows), plots))
     return entries
+
+
+def ranking_metrics(rows: list[dict[str, str]]) -> dict[str, Any]:
+    """A ``ranking.csv`` as an entry: the rows, the winner (highest consistency), and per metric
+    ``consistency:<name>`` and ``accuracy:<name>`` (what the study gate tracks)."""
+    m: dict[str, Any] = {"kind": "ranking", "ranking": rows}
+    scored = [r for r in rows if r.get("consistency") not in (None, "")]
+    if scored:
+        m["winner"] = max(scored, key=lambda r: float(r["consistency"]))["metric"]
+    for r in scored:
+        m[f"consistency:{r['metric']}"] = float(r["consistency"])
+        m[f"accuracy:{r['metric']}"] = float(r["accuracy"])
+    m["_order"] = [r["metric"] for r in sorted(scored, key=lambda r: -float(r["consistency"]))]
+    return m
+
+
+def entry_data_kind(e: Entry) -> str:
+    """The entry's data kind (module docstring)."""
+    k = (e.metrics.get("contract") or {}).get("data_kind") or e.metrics.get("data_kind")
+    return k if k in ("synthetic", "semi-synthetic", "real") else "unspecified"
+
+
+def entry_source(e: Entry) -> str:
+    """Who produced the figures: ``blurbench slam``, the synthesis floor (blurred input scored against its sharp
+    ground truth), or an external estimate evaluated here."""
+    c = e.metrics.get("contract") or {}
+    if c.get("system"):
+        return str(c["system"])
+    if e.metrics.get("kind") == "renders" and c.get("source") == "synthesis":
+        return "synthesis floor (no deblurring)"
+    return c.get("source") or "external estimate"
 
 
 def _fmt(v: Any, digits: int = 4) -> str:
@@ -97,31 +151,57 @@ def _fmt(v: Any, digits: int = 4) -> str:
     return str(v)
 
 
+DATA_KIND_TITLES = {"real": "real data", "semi-synthetic": "semi-synthetic data (real frames, synthesized blur)",
+                    "synthetic": "synthetic data (rendered scenes)", "unspecified": "data of unspecified kind"}
+
+
 def leaderboard_markdown(entries: list[Entry], title: str = "blurbench leaderboard") -> str:
     traj = [e for e in entries if e.metrics.get("ate_rmse_m") is not None]
-    imgs = [e for e in entries if e.metrics.get("psnr_db") is not None]
+    imgs = [e for e in entries if e.metrics.get("psnr_db") is not None or
+            (e.metrics.get("heldout") or {}).get("psnr_db") is not None]
     lines = [f"# {title}", "", f"Generated {time.strftime('%Y-%m-%d %H:%M:%S')} by `blurbench report`. Figures "
-             "measured here are ours; the paper's are in the last table, labelled as such.", ""]
-    if traj:
-        lines += ["## Trajectories", "",
-                  "| entry | alignment | poses | ATE RMSE (mm) | ATE mean (mm) | ATE max (mm) | RPE trans RMSE (mm) | "
-                  "RPE rot RMSE (°) |",
-                  "|---|---|---:|---:|---:|---:|---:|---:|"]
-        for e in sorted(traj, key=lambda e: (e.metrics["ate_rmse_m"], e.name)):
+             "measured here are ours; the paper's are in the last table, labelled as such. Each table holds one kind "
+             "of data: results on rendered scenes are never ranked against real footage.", ""]
+    for kind in ("real", "semi-synthetic", "synthetic", "unspecified"):
+        rows = [e for e in traj if entry_data_kind(e) == kind]
+        if not rows:
+            continue
+        lines += [f"## Trajectories — {DATA_KIND_TITLES[kind]}", "",
+                  "| entry | source | alignment | poses | ATE RMSE (mm) | ATE mean (mm) | ATE max (mm) | "
+                  "RPE trans RMSE (mm) | RPE rot RMSE (°) |",
+                  "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+        for e in sorted(rows, key=lambda e: (e.metrics["ate_rmse_m"], e.name)):
             m = e.metrics
             mm = [_fmt(None if m.get(k) is None else 1000.0 * m[k], 3)
                   for k in ("ate_rmse_m", "ate_mean_m", "ate_max_m", "rpe_trans_rmse_m")]
-            lines.append(f"| {e.name} | {m.get('alignment')} | {m.get('num_associated')} | {' | '.join(mm)} | "
-                         f"{_fmt(m.get('rpe_rot_rmse_deg'), 3)} |")
+            lines.append(f"| {e.name} | {entry_source(e)} | {m.get('alignment')} | {m.get('num_associated')} | "
+                         f"{' | '.join(mm)} | {_fmt(m.get('rpe_rot_rmse_deg'), 3)} |")
         lines.append("")
-    if imgs:
-        lines += ["## Renderings", "", "| entry | images | PSNR (dB) | SSIM | LPIPS | exposure compensation |",
-                  "|---|---:|---:|---:|---:|---|"]
-        for e in sorted(imgs, key=lambda e: (-e.metrics["psnr_db"], e.name)):
+    for kind in ("real", "semi-synthetic", "synthetic", "unspecified"):
+        rows = [e for e in imgs if entry_data_kind(e) == kind]
+        if not rows:
+            continue
+        lines += [f"## Renderings — {DATA_KIND_TITLES[kind]}", "",
+                  "| entry | source | views | images | PSNR (dB) | SSIM | LPIPS | exposure compensation |",
+                  "|---|---|---|---:|---:|---:|---:|---|"]
+
+        def psnr_of(e):
+            h = e.metrics.get("heldout") or {}
+            return h.get("psnr_db") if h.get("psnr_db") is not None else e.metrics.get("psnr_db")
+
+        for e in sorted(rows, key=lambda e: (-(psnr_of(e) or 0.0), e.name)):
             m = e.metrics
             c = m.get("contract", {}).get("images", {})
-            lines.append(f"| {e.name} | {c.get('count', '—')} | {_fmt(m['psnr_db'], 2)} | {_fmt(m.get('ssim'))} | "
-                         f"{_fmt(m.get('lpips'))} | {c.get('exposure_compensation', '—')} |")
+            h = m.get("heldout") or {}
+            if h.get("psnr_db") is not None:
+                lines.append(f"| {e.name} | {entry_source(e)} | held-out | {h.get('count', '—')} | "
+                             f"{_fmt(h['psnr_db'], 2)} | {_fmt(h.get('ssim'))} | {_fmt(h.get('lpips'))} | "
+                             f"per-image affine (raw: {_fmt(h.get('psnr_raw_db'), 2)} dB) |")
+            if m.get("psnr_db") is not None:
+                views = "keyframes (trained on)" if entry_source(e) == "blurbench slam" else "all frames"
+                lines.append(f"| {e.name} | {entry_source(e)} | {views} | {c.get('count', '—')} | "
+                             f"{_fmt(m['psnr_db'], 2)} | {_fmt(m.get('ssim'))} | {_fmt(m.get('lpips'))} | "
+                             f"{c.get('exposure_compensation', '—')} |")
         lines.append("")
     rankings = [e for e in entries if e.metrics.get("kind") == "ranking"]
     for e in rankings:
@@ -199,20 +279,67 @@ def write_leaderboard(entries: list[Entry], out_dir: str | Path) -> tuple[Path, 
 # baseline
 
 
-def make_baseline(entries: list[Entry]) -> dict[str, dict[str, dict[str, Any]]]:
+def _flat(m: dict[str, Any]) -> dict[str, Any]:
+    """An entry's trackable figures: the top-level ones and the held-out block as ``heldout_*``."""
+    out = dict(m)
+    h = m.get("heldout") or {}
+    out["heldout_psnr_db"], out["heldout_ssim"] = h.get("psnr_db"), h.get("ssim")
+    return out
+
+
+def make_baseline(entries: list[Entry], spread: dict[str, dict[str, dict[str, float]]] | None = None
+                  ) -> dict[str, dict[str, dict[str, Any]]]:
+    """The tracked figures of ``entries`` with their tolerances (module docstring). ``spread``: the output of
+    :func:`measure_spread` (per entry and figure ``{"spread": std, "n": seeds}``) for run entries."""
     base: dict[str, dict[str, dict[str, Any]]] = {}
     for e in entries:
-        tol = RUN_TOL if e.name.startswith("slam/") else DEFAULT_TOL
-        figs = {k: {"value": e.metrics[k], "tol": tol[k], "better": better} for k, better in TRACKED.items()
-                if isinstance(e.metrics.get(k), (int, float))}
+        if e.metrics.get("kind") == "ranking":
+            figs = _ranking_baseline(e.metrics)
+            if figs:
+                base[e.name] = figs
+            continue
+        run = e.name.startswith("slam/")
+        m = _flat(e.metrics)
+        figs = {}
+        for k, better in TRACKED.items():
+            v = m.get(k)
+            if not isinstance(v, (int, float)) or isinstance(v, bool):
+                continue
+            spec: dict[str, Any] = {"value": v, "tol": (RUN_TOL if run else DEFAULT_TOL)[k], "rel": 0.0,
+                                    "better": better}
+            if run:
+                sp = ((spread or {}).get(e.name) or {}).get(k)
+                if sp and v:
+                    spec["rel"] = round(max(REL_FLOOR, K_SPREAD * sp["spread"] / abs(v)), 4)
+                    spec["spread"] = sp["spread"]
+                    spec["spread_seeds"] = sp["n"]
+                else:
+                    spec["rel"] = RUN_REL[k]
+            figs[k] = spec
         if figs:
             base[e.name] = figs
     return base
 
 
+def _ranking_baseline(m: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    figs: dict[str, dict[str, Any]] = {}
+    if m.get("winner"):
+        figs["winner"] = {"value": m["winner"], "better": "equal"}
+    for name in m.get("_order", [])[:RANKING_TOP]:
+        for fig, better in (("consistency", "higher"), ("accuracy", "higher")):
+            a, r = RANKING_TOL[fig]
+            figs[f"{fig}:{name}"] = {"value": m[f"{fig}:{name}"], "tol": a, "rel": r, "better": better}
+    return figs
+
+
+def tolerance(spec: dict[str, Any]) -> float:
+    """``max(tol, rel · |value|)`` of a baseline figure."""
+    return max(float(spec.get("tol", 0.0)), float(spec.get("rel", 0.0)) * abs(float(spec["value"])))
+
+
 def check_baseline(entries: list[Entry], baseline: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
-    """Regressions (one line each): figures worse than the baseline beyond their tolerance, and baseline
-    entries or figures that are missing now."""
+    """Regressions (one line each): figures worse than the baseline beyond their tolerance, an ``equal`` figure that
+    changed, and baseline entries or figures that are missing now."""
     by_name = {e.name: e for e in entries}
     problems = []
     for name, figs in baseline.items():
@@ -220,15 +347,21 @@ def check_baseline(entries: list[Entry], baseline: dict[str, dict[str, dict[str,
         if e is None:
             problems.append(f"{name}: missing (in the baseline, not in the results)")
             continue
+        m = _flat(e.metrics)
         for k, spec in figs.items():
-            v = e.metrics.get(k)
+            v = m.get(k)
+            if spec.get("better") == "equal":
+                if v != spec["value"]:
+                    problems.append(f"{name}: {k} = {v!r}, baseline {spec['value']!r} (must not change)")
+                continue
             if not isinstance(v, (int, float)):
                 problems.append(f"{name}: {k} missing")
                 continue
             worse = (v - spec["value"]) if spec["better"] == "lower" else (spec["value"] - v)
-            if worse > spec["tol"]:
+            tol = tolerance(spec)
+            if worse > tol:
                 problems.append(f"{name}: {k} = {v:.6g}, baseline {spec['value']:.6g} ({spec['better']} is better, "
-                                f"tolerance {spec['tol']:g})")
+                                f"tolerance {tol:.3g} = max({spec.get('tol', 0):g}, {spec.get('rel', 0):g} x value))")
     return problems
 
 
@@ -237,7 +370,7 @@ def check_baseline(entries: list[Entry], baseline: dict[str, dict[str, dict[str,
 
 
 def run_suite(suite_path: str | Path, work_dir: str | Path, shared_data: str | Path | None = None,
-              progress: bool = True) -> list[str]:
+              progress: bool = True, seed: int | None = None, kinds: tuple[str, ...] | None = None) -> list[str]:
     """Run the jobs of a suite file into ``work_dir``; returns the result folders written.
 
     Job kinds: ``eval`` (``est``, ``gt`` and any EvalConfig option, or ``renders``/``gt_images``), ``slam``
@@ -245,7 +378,11 @@ def run_suite(suite_path: str | Path, work_dir: str | Path, shared_data: str | P
     ``synthesize`` (``seq`` + SynthConfig options, then the blurry frames are scored against the sharp ground
     truth: the "no deblurring" floor) and ``rank`` (``pairs``: pair datasets, ``metrics``: names; the detector
     study, written as ``ranking.csv`` and friends). Paths may use ``{shared}`` for the shared data folder and ``{work}``;
-    a job whose inputs are missing is skipped with a warning (the baseline check then reports it).
+    a job whose inputs are missing is skipped with a warning (the baseline check then reports it). ``data_kind``
+    (``synthetic``, ``semi-synthetic``, ``real``) is recorded in the result's contract; ``slam`` jobs find theirs.
+
+    ``seed``: run the ``slam`` jobs with this seed (SLAM and demo synthesis) instead of theirs; ``kinds``: only jobs
+    of these kinds (:func:`measure_spread` reruns the ``slam`` jobs).
     """
     from ..config import build_config
     from ..datasets import open_sequence
@@ -262,9 +399,25 @@ def run_suite(suite_path: str | Path, work_dir: str | Path, shared_data: str | P
     def sub(v):
         return v.format(shared=shared, work=work) if isinstance(v, str) else v
 
+    def stamp(out: Path, data_kind: str | None, source: str) -> None:
+        import json
+
+        from ..io import write_json_atomic
+
+        mj = out / "metrics.json"
+        m = json.loads(mj.read_text())
+        m.setdefault("contract", {})
+        if data_kind:
+            m["contract"]["data_kind"] = data_kind
+        m["contract"].setdefault("source", source)
+        write_json_atomic(mj, m)
+
     for job in spec.get("jobs", []):
         job = {k: sub(v) for k, v in job.items()}
         name, kind = job.pop("name"), job.pop("kind")
+        data_kind = job.pop("data_kind", None)
+        if kinds is not None and kind not in kinds:
+            continue
         out = work / name
         missing = [job[k] for k in ("est", "gt", "seq", "renders", "gt_images") if k in job and
                    not str(job[k]).startswith("demo") and not Path(job[k]).exists()]
@@ -276,6 +429,7 @@ def run_suite(suite_path: str | Path, work_dir: str | Path, shared_data: str | P
             res = evaluate(args["est"], args["gt"], build_config(EvalConfig, job), renders=args["renders"],
                            gt_images=args["gt_images"], keyframes=args["keyframes"])
             write_results(res, out)
+            stamp(out, data_kind, "external estimate")
         elif kind == "synthesize":
             seq_opts = job.pop("seq_options", {}) or {}
             seq = open_sequence(job.pop("seq"), **seq_opts)
@@ -287,6 +441,7 @@ def run_suite(suite_path: str | Path, work_dir: str | Path, shared_data: str | P
             else:
                 renders, gts = syn / "rgb", syn / "sharp"
             write_results(evaluate(None, None, EvalConfig(), renders=renders, gt_images=gts), out)
+            stamp(out, data_kind or ("synthetic" if seq.format == "demo" else "semi-synthetic"), "synthesis")
         elif kind == "rank":
             from ..metrics.rank import load_pairs, rank_metrics
 
@@ -296,12 +451,44 @@ def run_suite(suite_path: str | Path, work_dir: str | Path, shared_data: str | P
         elif kind == "slam":
             from ..slam import DemoInput, SlamConfig, open_slam_input, run_slam
 
-            demo = DemoInput(**(job.pop("demo", None) or {}))
+            demo_opts = dict(job.pop("demo", None) or {})
+            if seed is not None:
+                job["seed"], demo_opts["seed"] = seed, seed
+            demo = DemoInput(**demo_opts)
             spec_seq = job.pop("seq")
             cfg = build_config(SlamConfig, job)
             seq = open_slam_input(spec_seq, out, cfg.width, cfg.height, demo, progress=progress)
+            if (out / "checkpoint.pt").exists() or (out / "metrics.json").exists():
+                import shutil
+
+                shutil.rmtree(out)
             run_slam(seq, cfg, out, progress=progress)
         else:
             raise ConfigError(f"{suite_path}: job {name}: unknown kind {kind!r} (eval, synthesize, rank or slam)")
         done.append(str(out))
     return done
+
+
+def measure_spread(suite_path: str | Path, work_dir: str | Path, seeds: int = 3,
+                   shared_data: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
+    """Rerun the suite's ``slam`` jobs with seeds ``0 .. seeds-1`` (into ``work_dir/s<k>``) and return, per entry and
+    tracked figure, ``{"mean", "spread" (sample std), "n", "values"}`` — the run-to-run spread the baseline's
+    relative tolerances come from."""
+    import numpy as np
+
+    if seeds < 2:
+        raise ConfigError("measuring a spread needs at least 2 seeds")
+    per: dict[str, dict[str, list[float]]] = {}
+    for k in range(seeds):
+        run_suite(suite_path, Path(work_dir) / f"s{k}", shared_data, progress=progress, seed=k, kinds=("slam",))
+        for e in collect([Path(work_dir) / f"s{k}"]):
+            m = _flat(e.metrics)
+            for fig in TRACKED:
+                v = m.get(fig)
+                if isinstance(v, (int, float)) and not isinstance(v, bool):
+                    per.setdefault(e.name, {}).setdefault(fig, []).append(float(v))
+    out: dict[str, Any] = {}
+    for name, figs in per.items():
+        out[name] = {fig: {"mean": float(np.mean(v)), "spread": float(np.std(v, ddof=1)), "n": len(v),
+                           "values": v} for fig, v in figs.items() if len(v) >= 2}
+    return out

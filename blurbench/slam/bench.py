@@ -1,74 +1,238 @@
-"""``blurbench bench slam``: the SLAM targets of the issue, measured side by side in one run (a benchmark, not a
-test). Every configuration runs in a fresh child process so that its peak memory is its own.
+"""``blurbench bench slam``: the SLAM benchmark suites, every configuration on the same frames, several seeds, mean ±
+spread (a benchmark, not a test).
 
-Rows (JSON): ``{"sequence", "system", "frames", "ate_rmse_m", "ate_kf_rmse_m", "psnr_db", "ssim", "fps",
-"peak_rss_mb", "classes", ...}`` for
+Suites (:data:`SUITES`)
+    ``kitchen`` — *semi-synthetic*: the real 7-Scenes redkitchen frames 130–439 (real Kinect depth, real colour, the
+    real hand-held trajectory; the window leaves out the ground truth's two jumps of 3–4 cm in one frame, at frames
+    121–122 and 448) blurred by :func:`blurbench.synth.synthesize` as hand-held footage at 10 Hz: every third frame
+    (``stride`` 3) is an output frame, exposed for 8 ms outside bursts and for the whole 100 ms output interval in
+    bursts (10 of every 30 input frames, the burst phase drawn from the seed; blur paths up to ~40 px at 640×480),
+    with Poisson–Gaussian noise and the depth integrated over the exposure. The sharp-input control is the same
+    frames with no exposure (the same noise). Its ATE is reported after a Sim(3) alignment beside the SE(3) one: the
+    7-Scenes depth is short of the ground truth's scale by 4.7 % (measured: the Sim(3) scale is 1.047 for every
+    configuration, depth-only ICP included), which would otherwise add an error proportional to the path length to
+    every row alike.
+    ``demo`` — *synthetic*: the embedded scene along the whole fr1_desk path at 10 Hz with mixed blur and the
+    Kinect-like sensor model (:mod:`blurbench.synth.sensor`); loops close on it.
 
-- the demo scene with synthesized mixed blur: ours (detector routing with the default relative threshold and with
-  the detector's fixed calibrated one; tracking deblurred frames on the deblurrer's output instead of the
-  observation; keyframe poses refined through the map), ``--blur-handling off``, ``--blur-handling all``, and
-  OpenCV's RGB-D odometry chained frame to frame;
-- ``7scenes_redkitchen`` (500 real frames, when ``shared_data`` has it): ours and OpenCV's odometry;
+Rows (:attr:`Suite.rows`): the default configuration, the ablations (``--blur-handling off|all``, the fixed
+threshold, photometric-dominant tracking with and without blur handling, the defaults under re-examination), the
+sharp-input control and OpenCV's RGB-D odometry chained frame to frame. Every row runs on the same synthesized
+frames of a seed; each seed synthesizes its own (noise, burst placement, exposures) and seeds the SLAM run.
 
-followed by a ``"targets"`` row that checks the issue's targets on those figures.
+Statistics: per row and figure the mean, the sample standard deviation over seeds (the *spread*), min and max. A
+comparison counts only when the two rows' means differ by more than the sum of their spreads (the ±1 σ intervals do
+not overlap); the paired difference per seed is reported beside it.
+
+Every run is a fresh child process (its peak memory and time are its own) and writes its result under
+``work/runs/<suite>/<row>/s<seed>/result.json``; a rerun with the same ``work`` skips finished runs, so an
+interrupted benchmark resumes. The artefact is ``reports/bench/slam-<suite>.json`` (with machine, threads, versions
+and commit, :mod:`blurbench.artifacts`) and a plot beside it.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import logging
+import math
 import multiprocessing as mp
 import resource
-import tempfile
 import time
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
+log = logging.getLogger(__name__)
 
-def _ate(ts: np.ndarray, T: np.ndarray, seq) -> float:
+FIGURES = ("ate_rmse_m", "ate_sim3_rmse_m", "sim3_scale", "ate_kf_rmse_m", "heldout_psnr_db", "heldout_psnr_raw_db", "heldout_ssim", "kf_psnr_db",
+           "fps", "fps_processing", "loops", "keyframes", "peak_rss_mb")
+
+
+@dataclass(frozen=True)
+class Row:
+    """One configuration of a suite: ``kind`` ``ours`` (``blurbench slam`` with ``options``) or ``opencv``
+    (``cv2.Odometry`` RGB-D, frame to frame), on the suite's ``blurred`` or ``sharp`` input."""
+
+    name: str
+    kind: str
+    options: dict[str, Any] = field(default_factory=dict)
+    input: str = "blurred"
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class Suite:
+    name: str
+    data_kind: str
+    """``synthetic`` (a rendered scene), ``semi-synthetic`` (real frames, synthesized blur) or ``real``."""
+    description: str
+    rows: tuple[Row, ...]
+    default_frames: int | None
+    ate: str = "ate_rmse_m"
+    """The ATE figure the targets use (``ate_sim3_rmse_m`` where the data's depth and ground truth disagree in
+    scale)."""
+
+
+KITCHEN_START = 130
+"""First 7-Scenes redkitchen frame of the kitchen suite (the ground truth jumps 3.6 cm in one frame at 121–122)."""
+
+
+def kitchen_synth_config(seed: int, sharp: bool, frames: int | None):
+    """The kitchen suite's synthesis (module docstring); ``sharp``: the control, no exposure."""
+    from ..synth import SynthConfig
+
+    return SynthConfig(subframes=11, exposure=0.0 if sharp else 3.0, exposure_min=0.0 if sharp else 0.25,
+                       schedule="bursts", burst_every=30, burst_length=10, burst_phase=None, stride=3, noise=True,
+                       seed=seed, start=KITCHEN_START, max_frames=frames, preview=False, workers=2)
+
+
+def _ours(name: str, description: str, input: str = "blurred", **options) -> Row:
+    return Row(name, "ours", options, input, description)
+
+
+RGB_WEIGHTED = {"tracking.depth_weight": 0.05}
+"""Photometric-dominant tracking: the depth term at 1/20 of its weight, so the benchmark measures what blur does
+to photometric tracking (exact or good depth hides it)."""
+
+KITCHEN_ROWS = (
+    _ours("default", "blurbench slam, default configuration"),
+    _ours("off", "--blur-handling off: every frame sharp", blur_handling="off"),
+    _ours("all", "--blur-handling all: every frame deblurred and mapped as blurry", blur_handling="all"),
+    _ours("fixed threshold", "the detector's calibrated threshold instead of the relative one", threshold="fixed"),
+    _ours("sharp input", "control: the same frames unblurred (same noise)", input="sharp"),
+    _ours("rgb-weighted", "photometric-dominant tracking (depth weight 0.05)", **RGB_WEIGHTED),
+    _ours("rgb-weighted off", "photometric-dominant tracking, --blur-handling off", blur_handling="off",
+          **RGB_WEIGHTED),
+    _ours("rgb-weighted no blur-aware", "photometric-dominant tracking without blur-aware tracking",
+          blur_aware_tracking=False, **RGB_WEIGHTED),
+    _ours("no blur-aware tracking", "blurry frames aligned to the sharp keyframe only (exposure assumed 0.5)",
+          blur_aware_tracking=False),
+    _ours("growth stride 1", "a Gaussian seeded per pixel instead of per 2x2 block", **{"growth.stride": 1}),
+    _ours("keyframes wait for sharp frames", "a due keyframe waits up to 6 frames for a sharp one",
+          keyframe_patience=6),
+    _ours("blur model for deblurred keyframes", "deblurred keyframes mapped through virtual sub-frames against the "
+          "observation instead of the deblurred image", deblurred_target="blur_model"),
+    _ours("paper success test", "the authors' Laplacian ratio on the raw images", success_test="paper"),
+    _ours("poses through the map", "keyframe poses refined through the map", **{"mapping.optimize_poses": True}),
+    _ours("tracked on deblurred", "deblurred frames tracked on the deblurrer's output", track_on="deblurred"),
+    _ours("frame-to-model", "every pose refined against a render of the map", refine_with_map=True),
+    Row("opencv", "opencv", {}, "blurred", "cv2.Odometry RGB-D, chained frame to frame"),
+)
+DEMO_ROWS = (
+    _ours("default", "blurbench slam, default configuration"),
+    _ours("off", "--blur-handling off", blur_handling="off"),
+    _ours("sharp input", "control: the same path without motion blur (same sensor)", input="sharp"),
+    Row("opencv", "opencv", {}, "blurred", "cv2.Odometry RGB-D, chained frame to frame"),
+)
+SUITES: dict[str, Suite] = {
+    "kitchen": Suite("kitchen", "semi-synthetic",
+                     "7-Scenes redkitchen, real frames 130-439 at 10 Hz (stride 3), 8 ms exposures with bursts of "
+                     "100 ms (10 of every 30 input frames), Poisson-Gaussian noise, depth integrated over the exposure;"
+                     " ATE after Sim(3) alignment (the data's depth is 4.7 % short of its ground truth's scale)",
+                     KITCHEN_ROWS, 103, ate="ate_sim3_rmse_m"),
+    "demo": Suite("demo", "synthetic",
+                  "the embedded scene, whole fr1_desk path at 10 Hz, mixed blur (exposure uniform in [0, 33 ms]), "
+                  "Kinect-like sensor model", DEMO_ROWS, None),
+}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# inputs
+
+
+def make_input(suite: str, seed: int, sharp: bool, work: Path, frames: int | None, width: int, height: int,
+               shared: Path | None) -> Path:
+    """The synthesized input folder of ``suite`` for ``seed`` (made once, reused)."""
+    if suite == "kitchen":
+        from ..datasets import open_sequence
+        from ..synth import synthesize
+
+        src = (shared / "7scenes_redkitchen") if shared else None
+        if src is None or not src.is_dir():
+            from ..errors import DataMissingError
+
+            raise DataMissingError(f"the kitchen suite needs the 7-Scenes redkitchen frames at {src}",
+                                   hint="pass --shared-data DIR with DIR/7scenes_redkitchen (500 frames from "
+                                        "andyzeng/tsdf-fusion-python's data/ folder)")
+        out = work / "inputs" / f"kitchen-{'sharp' if sharp else 'blurred'}-s{seed}-{frames or 'all'}"
+        if not (out / "manifest.json").is_file():
+            synthesize(open_sequence(str(src)), kitchen_synth_config(seed, sharp, frames), out, resume=out.exists(),
+                       progress=False)
+        return out
+    if suite == "demo":
+        from . import DemoInput, open_slam_input
+
+        d = DemoInput(frames=frames, blur="none" if sharp else "mixed", seed=seed)
+        return Path(open_slam_input("demo", work, width, height, d, progress=False).root)
+    raise ValueError(f"unknown suite {suite!r} (known: {', '.join(SUITES)})")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# one run (in a child process)
+
+
+def _ate_both(seq, ts: np.ndarray, T: np.ndarray) -> dict[str, float]:
+    """ATE RMSE after SE(3) and Sim(3) alignment (and the Sim(3) scale) against the sequence's ground truth."""
     from ..evaluation.trajectory_metrics import evaluate_trajectory
     from ..trajectory import Trajectory
 
-    gt = seq.trajectory()
-    res = evaluate_trajectory(gt, Trajectory(ts, T), "se3", 0.005, 0.0, None, 1.0, "f")
-    return float(res.metrics()["ate_rmse_m"])
+    out = {}
+    for al in ("se3", "sim3"):
+        m = evaluate_trajectory(seq.trajectory(), Trajectory(ts, T), al, 0.005, 0.0, None, 1.0, "f").metrics()
+        out["ate_rmse_m" if al == "se3" else "ate_sim3_rmse_m"] = float(m["ate_rmse_m"])
+        if al == "sim3":
+            out["sim3_scale"] = float(m["scale"])
+    return out
 
 
-def _run_ours(spec: str, out: str, options: dict[str, Any], demo: dict[str, Any] | None) -> dict[str, Any]:
+def _run_ours(seq_path: str, out: str, options: dict[str, Any]) -> dict[str, Any]:
     from ..config import build_config
-    from . import DemoInput, SlamConfig, open_slam_input, run_slam
+    from ..datasets import open_sequence
+    from . import SlamConfig, run_slam
 
     cfg = build_config(SlamConfig, options)
-    seq = open_slam_input(spec, out, cfg.width, cfg.height, DemoInput(**(demo or {})), progress=False)
+    seq = open_sequence(seq_path)
     t0 = time.perf_counter()
     res = run_slam(seq, cfg, out, progress=False)
     wall = time.perf_counter() - t0
     m = res.metrics or {}
-    import json
-
     rt = json.loads((Path(out) / "runtime.json").read_text())
-    return {"frames": res.frames, "keyframes": res.keyframes, "gaussians": res.gaussians, "loops": res.loops,
-            "ate_rmse_m": m.get("ate_rmse_m"), "ate_kf_rmse_m": (m.get("keyframes") or {}).get("ate_rmse_m"),
-            "psnr_db": m.get("psnr_db"), "ssim": m.get("ssim"), "fps": round(res.frames / wall, 3),
-            "classes": rt.get("classes"), "stage_s": rt.get("stage_s")}
+    held = m.get("heldout") or {}
+    from ..trajectory import read_tum_trajectory
+
+    est = read_tum_trajectory(Path(out) / "trajectory.txt")
+    both = _ate_both(seq, est.timestamps_s, est.T_wc)
+    return {**both, "frames": res.frames, "keyframes": res.keyframes, "gaussians": res.gaussians, "loops": res.loops,
+            "ate_kf_rmse_m": (m.get("keyframes") or {}).get("ate_rmse_m"),
+            "kf_psnr_db": m.get("psnr_db"), "heldout_psnr_db": held.get("psnr_db"),
+            "heldout_psnr_raw_db": held.get("psnr_raw_db"), "heldout_ssim": held.get("ssim"),
+            "heldout_count": held.get("count"), "fps": round(res.frames / wall, 4), "fps_processing": rt.get("fps"),
+            "classes": rt.get("classes"), "stage_s": rt.get("stage_s"), "threads": rt.get("threads")}
 
 
-def _run_opencv(spec: str, out: str, options: dict[str, Any], demo: dict[str, Any] | None) -> dict[str, Any]:
-    from . import DemoInput, open_slam_input
+def _run_opencv(seq_path: str, out: str, options: dict[str, Any]) -> dict[str, Any]:
+    from ..datasets import open_sequence
     from .baseline import opencv_rgbd_odometry
 
+    seq = open_sequence(seq_path)
     w, h = options.get("width", 320), options.get("height", 240)
-    seq = open_slam_input(spec, out, w, h, DemoInput(**(demo or {})), progress=False)
     t0 = time.perf_counter()
-    ts, T = opencv_rgbd_odometry(seq, width=w, height=h, max_frames=options.get("max_frames"))[:2]
+    ts, T = opencv_rgbd_odometry(seq, width=w, height=h)[:2]
     wall = time.perf_counter() - t0
-    return {"frames": len(ts), "ate_rmse_m": _ate(ts, T, seq), "fps": round(len(ts) / wall, 3)}
+    return {"frames": len(ts), **_ate_both(seq, ts, T), "fps": round(len(ts) / wall, 3)}
 
 
-def _child(fn_name, args, q):
+def _child(kind: str, args: tuple, q) -> None:
     try:
-        fn = {"ours": _run_ours, "opencv": _run_opencv}[fn_name]
-        row = fn(*args)
+        import torch
+
+        threads = args[2].get("threads")
+        if threads:
+            torch.set_num_threads(int(threads))
+        row = {"ours": _run_ours, "opencv": _run_opencv}[kind](*args)
         row["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
         q.put(("ok", row))
     except BaseException as e:  # report, never hang the parent
@@ -77,85 +241,243 @@ def _child(fn_name, args, q):
         q.put(("error", f"{type(e).__name__}: {e}\n{traceback.format_exc()}"))
 
 
-def _isolated(fn_name: str, *args) -> dict[str, Any]:
+def run_isolated(kind: str, seq_path: str, out: str, options: dict[str, Any]) -> dict[str, Any]:
+    """One run in a fresh ``spawn`` process; ``{"error": traceback}`` when it failed."""
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=_child, args=(fn_name, args, q))
+    p = ctx.Process(target=_child, args=(kind, (seq_path, out, options), q))
     p.start()
     status, res = q.get()
     p.join()
-    if status != "ok":
-        return {"error": res}
-    return res
+    return res if status == "ok" else {"error": res}
 
 
-def bench_slam(shared_data: str | Path | None = None, demo_frames: int = 90, kitchen_frames: int = 500,
-               work: str | Path | None = None, quick: bool = False, threads: int | None = None) -> list[dict]:
-    """Run every configuration (module docstring); ``quick`` shortens everything for a smoke run."""
-    if quick:
-        demo_frames, kitchen_frames = min(demo_frames, 30), min(kitchen_frames, 30)
-    work = Path(work) if work else Path(tempfile.mkdtemp(prefix="blurbench-bench-slam-"))
-    base: dict[str, Any] = {"width": 320, "height": 240}
-    if threads:
-        base["threads"] = threads
-    demo = {"frames": demo_frames, "blur": "mixed"}
-    rows = []
-    demo_runs = [("ours", "detector/relative", {"threshold": "relative"}),
-                 ("ours", "detector/fixed", {"threshold": "fixed"}),
-                 ("ours", "tracked on deblurred", {"track_on": "deblurred"}),
-                 ("ours", "keyframe poses refined through the map", {"mapping.optimize_poses": True}),
-                 ("ours", "blur-handling off", {"blur_handling": "off"}),
-                 ("ours", "blur-handling all", {"blur_handling": "all"}),
-                 ("opencv", "cv2.Odometry RGB-D (frame to frame)", {})]
-    shared = Path(shared_data) if shared_data else None
-    from . import DemoInput, open_slam_input
-
-    # every demo run reads the same synthesized input, made once here
-    demo_seq = open_slam_input("demo", work / "demo", base["width"], base["height"], DemoInput(**demo),
-                               progress=False)
-    demo_path = str(demo_seq.root)
-    for kind, label, opts in demo_runs:
-        out = work / ("demo-" + label.split(" (")[0].replace("/", "-").replace(" ", "_"))
-        row = _isolated(kind, demo_path, str(out), {**base, **opts}, None)
-        rows.append({"sequence": f"demo (mixed blur, {demo_frames} frames)", "system": label, **row})
-    kitchen = shared / "7scenes_redkitchen" if shared else None
-    if kitchen is not None and kitchen.is_dir():
-        opts = {**base, "max_frames": kitchen_frames}
-        for kind, label in (("ours", "detector/relative"), ("opencv", "cv2.Odometry RGB-D (frame to frame)")):
-            row = _isolated(kind, str(kitchen), str(work / f"kitchen-{kind}"), opts, None)
-            rows.append({"sequence": f"7scenes_redkitchen ({kitchen_frames} frames)", "system": label, **row})
-    rows.append(_targets(rows))
-    return rows
+# ----------------------------------------------------------------------------------------------------------------
+# statistics
 
 
-def _targets(rows: list[dict]) -> dict[str, Any]:
-    def get(seq_prefix, system, key):
-        for r in rows:
-            if r["sequence"].startswith(seq_prefix) and r["system"] == system:
-                return r.get(key)
+def summarize(values: list[float | None]) -> dict[str, Any] | None:
+    """``{"mean", "spread" (sample std; 0 for one value), "min", "max", "n", "values"}`` of the finite values."""
+    v = [float(x) for x in values if x is not None and math.isfinite(float(x))]
+    if not v:
         return None
+    a = np.asarray(v)
+    return {"mean": float(a.mean()), "spread": float(a.std(ddof=1)) if a.size > 1 else 0.0, "min": float(a.min()),
+            "max": float(a.max()), "n": int(a.size), "values": v}
 
-    cv = "cv2.Odometry RGB-D (frame to frame)"
-    ours = "detector/relative"  # the default configuration
-    d_ate, d_psnr = get("demo", ours, "ate_rmse_m"), get("demo", ours, "psnr_db")
+
+def compare(a: dict[str, Any] | None, b: dict[str, Any] | None, paired: list[tuple[float, float]] | None = None
+            ) -> dict[str, Any] | None:
+    """Row ``a`` against row ``b`` on one figure: difference of the means, whether it exceeds the sum of the
+    spreads (``beyond_spread``), the ratio of the means, and the per-seed paired differences."""
+    if a is None or b is None:
+        return None
+    diff = a["mean"] - b["mean"]
+    out = {"difference": diff, "spreads": a["spread"] + b["spread"],
+           "beyond_spread": bool(abs(diff) > a["spread"] + b["spread"] and min(a["n"], b["n"]) >= 2),
+           "ratio": a["mean"] / b["mean"] if b["mean"] else None}
+    if paired:
+        d = [x - y for x, y in paired]
+        out["paired_differences"] = d
+        out["paired_mean"] = float(np.mean(d))
+        out["paired_spread"] = float(np.std(d, ddof=1)) if len(d) > 1 else 0.0
+    return out
+
+
+def aggregate(results: dict[str, dict[int, dict[str, Any]]]) -> dict[str, dict[str, Any]]:
+    """Per row: ``summarize`` of every figure over the seeds, plus the class counts summed."""
+    out = {}
+    for row, by_seed in results.items():
+        ok = {s: r for s, r in by_seed.items() if "error" not in r}
+        agg: dict[str, Any] = {"seeds": sorted(ok), "failed_seeds": sorted(set(by_seed) - set(ok))}
+        for f in FIGURES:
+            agg[f] = summarize([r.get(f) for r in ok.values()])
+        classes: dict[str, int] = {}
+        for r in ok.values():
+            for k, v in (r.get("classes") or {}).items():
+                classes[k] = classes.get(k, 0) + int(v)
+        agg["classes"] = classes or None
+        out[row] = agg
+    return out
+
+
+def _paired(results, a: str, b: str, fig: str) -> list[tuple[float, float]]:
+    ra, rb = results.get(a, {}), results.get(b, {})
+    return [(ra[s][fig], rb[s][fig]) for s in sorted(set(ra) & set(rb))
+            if ra[s].get(fig) is not None and rb[s].get(fig) is not None]
+
+
+def targets(suite: str, agg: dict[str, dict[str, Any]], results) -> dict[str, Any]:
+    """The issue's targets on the aggregated figures (None where a row is missing); the ATE figure is the suite's
+    (:attr:`Suite.ate`)."""
+    ate = SUITES[suite].ate if suite in SUITES else "ate_rmse_m"
+    def fig(row, f):
+        return (agg.get(row) or {}).get(f)
+
+    def cmp(a, b, f):
+        return compare(fig(a, f), fig(b, f), _paired(results, a, b, f))
+
     checks: dict[str, Any] = {}
+    if suite == "kitchen":
+        c = cmp("default", "off", ate)
+        checks["ATE default <= 0.9 x off, beyond the spread"] = None if c is None else {
+            **c, "ok": bool(c["ratio"] is not None and c["ratio"] <= 0.9 and c["beyond_spread"])}
+        c = cmp("default", "opencv", ate)
+        checks["ATE default <= 0.8 x OpenCV odometry, beyond the spread"] = None if c is None else {
+            **c, "ok": bool(c["ratio"] is not None and c["ratio"] <= 0.8 and c["beyond_spread"])}
+        c = cmp("rgb-weighted off", "rgb-weighted", ate)
+        checks["RGB-weighted tracking: blur effect (off vs default) beyond the spread"] = None if c is None else {
+            **c, "ok": bool(c["difference"] > 0 and c["beyond_spread"])}
+        c = cmp("default", "off", "heldout_psnr_db")
+        checks["held-out PSNR default >= off + 1 dB"] = None if c is None else {
+            **c, "ok": bool(c["difference"] >= 1.0)}
+        f = fig("default", "fps")
+        checks["throughput >= 0.5 frames/s (whole run)"] = None if f is None else {"mean": f["mean"],
+                                                                                   "ok": f["mean"] >= 0.5}
+    if suite == "demo":
+        c = cmp("default", "off", ate)
+        checks["ATE gap default vs off beyond the spread"] = None if c is None else {
+            **c, "ok": bool(c["difference"] < 0 and c["beyond_spread"])}
+        lp = fig("default", "loops")
+        checks[">= 1 loop closed (every seed)"] = None if lp is None else {"min": lp["min"], "ok": lp["min"] >= 1}
+    return checks
 
-    def check(name, ok_value):
-        checks[name] = None if ok_value is None else bool(ok_value)
 
-    check("demo ATE <= 1.5 cm", None if d_ate is None else d_ate <= 0.015)
-    check("demo keyframe PSNR >= 28 dB", None if d_psnr is None else d_psnr >= 28.0)
-    k_ate = get("7scenes", ours, "ate_rmse_m")
-    check("redkitchen ATE <= 5 cm", None if k_ate is None else k_ate <= 0.05)
-    for seq in ("demo", "7scenes"):
-        a, b = get(seq, ours, "ate_rmse_m"), get(seq, cv, "ate_rmse_m")
-        check(f"{seq}: ATE below cv2.Odometry", None if a is None or b is None else a < b)
-    off_ate, off_psnr = get("demo", "blur-handling off", "ate_rmse_m"), get("demo", "blur-handling off", "psnr_db")
-    check("blur handling vs off: lower ATE", None if d_ate is None or off_ate is None else d_ate < off_ate)
-    check("blur handling vs off: higher PSNR", None if d_psnr is None or off_psnr is None else d_psnr > off_psnr)
-    f_det, f_all = get("demo", ours, "fps"), get("demo", "blur-handling all", "fps")
-    all_psnr = get("demo", "blur-handling all", "psnr_db")
-    check("routing vs all: >= 1.5x faster", None if f_det is None or f_all is None else f_det >= 1.5 * f_all)
-    check("routing vs all: PSNR not lower", None if d_psnr is None or all_psnr is None else d_psnr >= all_psnr - 0.05)
-    check("throughput >= 0.5 frames/s", None if f_det is None else f_det >= 0.5)
-    return {"sequence": "targets", "system": "checks", **checks}
+# ----------------------------------------------------------------------------------------------------------------
+# the benchmark
+
+
+def _run_key(row: Row, seq_path: Path, base: dict[str, Any], seed: int) -> str:
+    payload = json.dumps({"row": asdict(row), "input": str(seq_path), "base": base, "seed": seed}, sort_keys=True,
+                         default=str)
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+def bench_slam(suites: tuple[str, ...] = ("kitchen", "demo"), seeds: int = 3, rows: tuple[str, ...] | None = None,
+               frames: dict[str, int | None] | None = None, shared_data: str | Path | None = None,
+               work: str | Path | None = None, threads: int | None = 2, width: int = 320, height: int = 240,
+               out_dir: str | Path | None = None, write: bool = True,
+               progress: Callable[[str], None] | None = print) -> dict[str, Any]:
+    """Run ``suites`` (module docstring) for ``seeds`` seeds; returns ``{suite: payload}`` and, with ``write``,
+    writes each payload as ``slam-<suite>.json`` (+ ``.png``) into ``out_dir`` (default ``reports/bench``)."""
+    from ..artifacts import write_artifact
+
+    work = Path(work) if work else Path("out") / "bench-slam"
+    shared = Path(shared_data) if shared_data else None
+    say = progress or (lambda s: None)
+    report: dict[str, Any] = {}
+    for sname in suites:
+        if sname not in SUITES:
+            raise ValueError(f"unknown suite {sname!r} (known: {', '.join(SUITES)})")
+        suite = SUITES[sname]
+        nframes = (frames or {}).get(sname, suite.default_frames)
+        chosen = [r for r in suite.rows if rows is None or r.name in rows]
+        base: dict[str, Any] = {"width": width, "height": height}
+        if threads:
+            base["threads"] = threads
+        results: dict[str, dict[int, dict[str, Any]]] = {r.name: {} for r in chosen}
+        t_suite = time.perf_counter()
+        for seed in range(seeds):
+            inputs: dict[str, Path] = {}
+            for r in chosen:
+                if r.input not in inputs:
+                    say(f"[{sname}] seed {seed}: input ({r.input})")
+                    inputs[r.input] = make_input(sname, seed, r.input == "sharp", work, nframes, width, height,
+                                                 shared)
+                seq_path = inputs[r.input]
+                opts = {**base, **r.options, "seed": seed}
+                key = _run_key(r, seq_path, opts, seed)
+                run_dir = work / "runs" / sname / r.name.replace(" ", "_") / f"s{seed}"
+                res_file = run_dir / "result.json"
+                if res_file.is_file() and json.loads(res_file.read_text()).get("key") == key:
+                    results[r.name][seed] = json.loads(res_file.read_text())["result"]
+                    say(f"[{sname}] seed {seed}: {r.name}: done before (skipped)")
+                    continue
+                say(f"[{sname}] seed {seed}: {r.name} ...")
+                t0 = time.perf_counter()
+                out = run_dir / "slam"
+                if out.exists():
+                    import shutil
+
+                    shutil.rmtree(out)
+                res = run_isolated(r.kind, str(seq_path), str(out), opts)
+                res["wall_s"] = round(time.perf_counter() - t0, 1)
+                results[r.name][seed] = res
+                if "error" in res:
+                    log.warning("%s / %s / seed %d failed:\n%s", sname, r.name, seed, res["error"])
+                from ..io import write_json_atomic
+
+                write_json_atomic(res_file, {"key": key, "result": res})
+                say(f"[{sname}] seed {seed}: {r.name}: " + (
+                    "FAILED" if "error" in res else f"ATE {100 * (res.get(suite.ate) or math.nan):.3g} cm, "
+                    f"held-out PSNR {res.get('heldout_psnr_db') or math.nan:.2f} dB, {res.get('fps')} frames/s"))
+        agg = aggregate(results)
+        payload = {"suite": sname, "data_kind": suite.data_kind, "description": suite.description, "ate": suite.ate,
+                   "frames": nframes, "seeds": seeds, "resolution": [width, height],
+                   "rows": [{"name": r.name, "kind": r.kind, "input": r.input, "options": r.options,
+                             "description": r.description, **agg[r.name]} for r in chosen],
+                   "runs": {name: {str(s): v for s, v in by.items()} for name, by in results.items()},
+                   "targets": targets(sname, agg, results),
+                   "statistics": "mean ± spread over seeds (spread = sample standard deviation); a difference "
+                                 "counts when it exceeds the sum of the two spreads",
+                   "wall_s": round(time.perf_counter() - t_suite, 1)}
+        report[sname] = payload
+        if write:
+            path = write_artifact(f"slam-{sname}", payload, out_dir, threads)
+            plot_suite(payload, path.with_suffix(".png"))
+            say(f"[{sname}] wrote {path}")
+    return report
+
+
+def plot_suite(payload: dict[str, Any], path: Path) -> Path:
+    """Bar charts of ATE and held-out PSNR per row with ±spread error bars and the single seeds as dots."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = payload["rows"]
+    names = [r["name"] for r in rows]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 0.45 * len(rows) + 1.8))
+    ate = payload.get("ate", "ate_rmse_m")
+    for ax, (f, label, scale) in zip(axes, ((ate, "ATE RMSE (cm)" + (", Sim(3)" if ate != "ate_rmse_m" else ""),
+                                             100.0),
+                                            ("heldout_psnr_db", "held-out PSNR (dB)", 1.0),
+                                            ("fps", "frames/s (whole run)", 1.0))):
+        y = np.arange(len(rows))
+        for k, r in enumerate(rows):
+            s = r.get(f)
+            if not s:
+                continue
+            ax.barh(k, s["mean"] * scale, xerr=s["spread"] * scale, color="#4c72b0" if r["kind"] == "ours"
+                    else "#999999", alpha=0.8, capsize=3)
+            ax.plot(np.asarray(s["values"]) * scale, [k] * len(s["values"]), "k.", ms=4)
+        ax.set_yticks(y, names if ax is axes[0] else [""] * len(rows))
+        ax.invert_yaxis()
+        ax.set_xlabel(label)
+        ax.grid(axis="x", alpha=0.3)
+    fig.suptitle(f"bench slam — {payload['suite']} ({payload['data_kind']}): {payload['seeds']} seeds, "
+                 f"mean ± spread", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def format_table(payload: dict[str, Any]) -> str:
+    """A terminal table of a suite: mean ± spread per row."""
+    def ms(s, scale=1.0, d=2):
+        return "—" if not s else f"{s['mean'] * scale:.{d}f} ± {s['spread'] * scale:.{d}f}"
+
+    ate = payload.get("ate", "ate_rmse_m")
+    head = "ATE Sim3 (cm)" if ate == "ate_sim3_rmse_m" else "ATE (cm)"
+    lines = [f"{payload['suite']} ({payload['data_kind']}, {payload['seeds']} seeds): {payload['description']}",
+             f"{'row':<24}{head:>18}{'held-out PSNR':>18}{'raw PSNR':>16}{'frames/s':>14}  classes"]
+    for r in payload["rows"]:
+        cl = ", ".join(f"{k} {v}" for k, v in sorted((r.get("classes") or {}).items()))
+        lines.append(f"{r['name']:<24}{ms(r.get(ate), 100, 3):>18}{ms(r.get('heldout_psnr_db')):>18}"
+                     f"{ms(r.get('heldout_psnr_raw_db')):>16}{ms(r.get('fps')):>14}  {cl}")
+    for name, c in payload["targets"].items():
+        lines.append(f"target: {name}: " + ("n/a" if c is None else ("ok" if c["ok"] else "MISSED")))
+    return "\n".join(lines)

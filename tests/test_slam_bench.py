@@ -1,0 +1,100 @@
+"""``blurbench bench slam``: the statistics (mean ± spread, differences that count), the targets, and a tiny run of
+the machinery (inputs shared by rows, per-run results, resume, the artefact with its environment)."""
+
+from __future__ import annotations
+
+import json
+import queue
+
+import pytest
+
+from blurbench.slam import bench as B
+
+
+def test_summarize_and_compare_count_only_differences_beyond_the_spread():
+    a = B.summarize([1.0, 1.2, 1.1])
+    assert a["mean"] == pytest.approx(1.1) and a["spread"] == pytest.approx(0.1) and a["n"] == 3
+    assert B.summarize([None, float("nan")]) is None
+    b = B.summarize([2.0, 2.1, 1.9])
+    c = B.compare(a, b, [(1.0, 2.0), (1.2, 2.1), (1.1, 1.9)])
+    assert c["beyond_spread"] and c["difference"] == pytest.approx(-0.9) and c["ratio"] == pytest.approx(1.1 / 2.0)
+    assert c["paired_mean"] == pytest.approx(-0.9)
+    near = B.summarize([1.15, 1.3, 1.0])
+    assert not B.compare(a, near)["beyond_spread"]  # the ±1σ intervals overlap
+    one = B.summarize([5.0])
+    assert not B.compare(one, B.summarize([1.0]))["beyond_spread"]  # one seed has no spread: nothing counts
+
+
+def _result(ate, psnr, fps=1.0, loops=0):
+    return {"ate_rmse_m": ate, "ate_sim3_rmse_m": ate, "heldout_psnr_db": psnr, "fps": fps, "loops": loops,
+            "classes": {"sharp": 3}}
+
+
+def test_the_kitchen_suite_ranks_by_the_sim3_ate():
+    assert B.SUITES["kitchen"].ate == "ate_sim3_rmse_m" and B.SUITES["demo"].ate == "ate_rmse_m"
+    cfg = B.kitchen_synth_config(4, False, 50)
+    assert cfg.start == B.KITCHEN_START and cfg.stride == 3 and cfg.burst_phase is None and cfg.seed == 4
+    sharp = B.kitchen_synth_config(4, True, 50)
+    assert sharp.exposure == 0 and sharp.exposure_min == 0 and sharp.noise and sharp.seed == 4  # same noise
+
+
+def test_targets_of_the_kitchen_suite():
+    res = {"default": {s: _result(0.010 + 0.0005 * s, 24.0 + 0.1 * s) for s in range(3)},
+           "off": {s: _result(0.015 + 0.0005 * s, 22.5 + 0.1 * s) for s in range(3)},
+           "opencv": {s: {"ate_rmse_m": 0.02 + 0.001 * s, "ate_sim3_rmse_m": 0.02 + 0.001 * s} for s in range(3)},
+           "rgb-weighted": {s: _result(0.011, 24.0) for s in range(3)},
+           "rgb-weighted off": {s: _result(0.011 + 0.0001 * s, 24.0) for s in range(3)}}
+    agg = B.aggregate(res)
+    assert agg["default"]["classes"] == {"sharp": 9}
+    t = B.targets("kitchen", agg, res)
+    assert t["ATE default <= 0.9 x off, beyond the spread"]["ok"]
+    assert t["ATE default <= 0.8 x OpenCV odometry, beyond the spread"]["ok"]
+    assert t["held-out PSNR default >= off + 1 dB"]["ok"]
+    assert t["throughput >= 0.5 frames/s (whole run)"]["ok"]
+    assert not t["RGB-weighted tracking: blur effect (off vs default) beyond the spread"]["ok"]  # within the spread
+    res["off"] = {s: _result(0.0102 + 0.0005 * s, 24.5) for s in range(3)}
+    t = B.targets("kitchen", B.aggregate(res), res)
+    assert not t["ATE default <= 0.9 x off, beyond the spread"]["ok"]
+    assert not t["held-out PSNR default >= off + 1 dB"]["ok"]
+
+
+def test_targets_of_the_demo_suite_need_a_loop_in_every_seed():
+    res = {"default": {0: _result(0.001, 25, loops=2), 1: _result(0.0011, 25, loops=0)},
+           "off": {0: _result(0.003, 24), 1: _result(0.0031, 24)}}
+    t = B.targets("demo", B.aggregate(res), res)
+    assert t["ATE gap default vs off beyond the spread"]["ok"]
+    assert not t[">= 1 loop closed (every seed)"]["ok"]
+
+
+@pytest.mark.slow
+def _in_process(kind, seq_path, out, options):
+    """``run_isolated`` without the fresh interpreter (the same child function; a spawn costs seconds here)."""
+    q = queue.SimpleQueue()
+    B._child(kind, (seq_path, out, options), q)
+    status, res = q.get()
+    return res if status == "ok" else {"error": res}
+
+
+def test_a_tiny_benchmark_run_resumes_and_writes_its_artefact(tmp_path, monkeypatch):
+    monkeypatch.setenv("BLURBENCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(B, "run_isolated", _in_process)
+    kw = dict(suites=("demo",), seeds=2, rows=("default", "opencv"), frames={"demo": 5}, work=tmp_path / "w",
+              width=64, height=48, out_dir=tmp_path / "bench", progress=None)
+    rep = B.bench_slam(**kw)
+    p = rep["demo"]
+    assert [r["name"] for r in p["rows"]] == ["default", "opencv"]
+    assert p["rows"][0]["ate_rmse_m"]["n"] == 2 and p["data_kind"] == "synthetic"
+    art = json.loads((tmp_path / "bench" / "slam-demo.json").read_text())
+    env = art["environment"]
+    assert env["threads"] == 2 and env["machine"]["cores"] and env["versions"]["torch"] and "commit" in env
+    assert (tmp_path / "bench" / "slam-demo.png").is_file()
+    # a rerun with the same work folder reuses every finished run
+    calls = []
+    monkeypatch.setattr(B, "run_isolated", lambda *a: calls.append(a) or {"error": "should not run"})
+    again = B.bench_slam(**kw)
+    assert not calls and again["demo"]["rows"][0]["ate_rmse_m"] == p["rows"][0]["ate_rmse_m"]
+
+
+def test_an_isolated_run_reports_the_childs_error_instead_of_hanging(tmp_path):
+    res = B.run_isolated("opencv", str(tmp_path / "no-such-sequence"), str(tmp_path / "out"), {})
+    assert set(res) == {"error"} and "no-such-sequence" in res["error"]
