@@ -111,6 +111,8 @@ KITCHEN_ROWS = (
     _ours("no blur-aware tracking", "blurry frames aligned to the sharp keyframe only (exposure assumed 0.5)",
           blur_aware_tracking=False),
     _ours("growth stride 1", "a Gaussian seeded per pixel instead of per 2x2 block", **{"growth.stride": 1}),
+    _ours("dense keyframes", "a keyframe every 6 cm or 6 degrees instead of 12 cm or 12 degrees",
+          keyframe_translation_m=0.06, keyframe_rotation_deg=6.0),
     _ours("keyframes wait for sharp frames", "a due keyframe waits up to 6 frames for a sharp one",
           keyframe_patience=6),
     _ours("blur model for deblurred keyframes", "deblurred keyframes mapped through virtual sub-frames against the "

@@ -81,8 +81,11 @@ class SlamConfig:
     failed_pose: str = _f("tracked", "pose of a frame whose deblurring failed: tracked (the alignment of the "
                                      "observation, when the tracker reports success) or predicted (constant "
                                      "velocity, the paper's Algorithm 1)")
-    keyframe_translation_m: float = _f(0.06, "new keyframe after this much translation from the last one (m)")
-    keyframe_rotation_deg: float = _f(6.0, "... or this much rotation (degrees)")
+    keyframe_translation_m: float = _f(0.12, "new keyframe after this much translation from the last one (m; "
+                                             "0.12 instead of 0.06 with 12 instead of 6 degrees: the whole demo "
+                                             "path in 5.6 instead of 7.3 minutes; see the bench slam row 'dense "
+                                             "keyframes' for what it costs)")
+    keyframe_rotation_deg: float = _f(12.0, "... or this much rotation (degrees)")
     keyframe_overlap: float = _f(0.7, "... or when less than this fraction of the frame's valid pixels re-project "
                                       "into the last keyframe")
     keyframe_max_gap: int = _f(20, "... or after this many frames")
