@@ -127,6 +127,7 @@ DEMO_ROWS = (
     _ours("default", "blurbench slam, default configuration"),
     _ours("off", "--blur-handling off", blur_handling="off"),
     _ours("sharp input", "control: the same path without motion blur (same sensor)", input="sharp"),
+    _ours("rgb-weighted", "photometric-dominant tracking (depth weight 0.05)", **RGB_WEIGHTED),
     Row("opencv", "opencv", {}, "blurred", "cv2.Odometry RGB-D, chained frame to frame"),
 )
 SUITES: dict[str, Suite] = {
