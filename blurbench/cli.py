@@ -217,7 +217,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     if args.measure_spread:
         if not args.suite:
             raise BlurbenchError("--measure-spread needs --suite FILE (its slam jobs are rerun with several seeds)")
-        spread = rep.measure_spread(args.suite, Path(args.work) / "spread", args.measure_spread,
+        work = Path(args.work)  # the spread runs beside --work, never inside it (they are not leaderboard entries)
+        spread = rep.measure_spread(args.suite, work.with_name(work.name + "-spread"), args.measure_spread,
                                     shared_data=args.shared_data, progress=not args.quiet)
         write_json_atomic(spread_path, {"schema": "blurbench.spread.v1", "seeds": args.measure_spread,
                                         "suite": str(args.suite), "entries": spread})
@@ -359,6 +360,12 @@ def cmd_bench_raster(args: argparse.Namespace) -> int:
 
         out["mapping"] = bench_mapping(*sizes[-1], n=ns[min(1, len(ns) - 1)])
     print(json.dumps(out, indent=2))
+    if not args.no_write:
+        import torch
+
+        from .artifacts import write_artifact
+
+        log.info("wrote %s", write_artifact("raster", out, args.out, torch.get_num_threads()))
     return 0
 
 
@@ -636,7 +643,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--repeats", type=int, default=3, help="timed runs per implementation (default: 3)")
     be.set_defaults(func=cmd_bench_eval)
     br = bsub.add_parser("raster", help="Gaussian rasteriser forward+backward time and peak memory per back-end, "
-                                        "side by side (JSON rows)")
+                                        "side by side (JSON rows; writes reports/bench/raster.json)")
     br.add_argument("--sizes", default="160x120,320x240", help="image sizes WxH, comma-separated (default: "
                                                                "160x120,320x240)")
     br.add_argument("--n", default="5000,20000,50000", help="Gaussian counts, comma-separated (default: 5000,20000,50000)")
@@ -645,6 +652,9 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--no-mapping", dest="mapping", action="store_false",
                     help="skip the mapping-iterations/s measurement (render + 0.8 L1 + 0.2 (1-SSIM) + depth L1 + "
                          "backward + Adam, on the largest size with the second N; default: measured)")
+    br.add_argument("--out", default=None, metavar="DIR",
+                    help="where the artefact raster.json goes (default: reports/bench)")
+    br.add_argument("--no-write", action="store_true", help="print only; write no artefact")
     br.set_defaults(func=cmd_bench_raster)
     bsl = bsub.add_parser("slam", help="the SLAM benchmark suites: every configuration on the same frames over "
                                        "several seeds, mean ± spread (writes reports/bench/slam-<suite>.json)",

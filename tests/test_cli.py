@@ -160,3 +160,13 @@ def test_datasets_export_real_7scenes_to_tum(tmp_path, shared_data, capsys):
         assert np.abs(a.depth_m() - b.depth_m()).max() <= 0.5 / 5000 + 1e-6
         assert np.allclose(a.T_wc, b.T_wc, atol=1e-9)
     assert main(["-q", "datasets", "export", str(src), "--out", str(out)]) == 2  # never overwrites
+
+
+def test_bench_raster_writes_its_artefact_with_the_environment(tmp_path, capsys):
+    assert main(["-q", "bench", "raster", "--sizes", "32x24", "--n", "64", "--repeats", "1", "--no-mapping",
+                 "--backends", "reference", "--out", str(tmp_path)]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    art = json.loads((tmp_path / "raster.json").read_text())
+    assert art["rows"] == printed["rows"] and art["name"] == "raster"
+    env = art["environment"]
+    assert env["threads"] >= 1 and env["machine"]["cores"] and env["versions"]["torch"] and "commit" in env

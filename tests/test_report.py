@@ -116,8 +116,37 @@ def test_committed_baseline_matches_committed_suite():
     suite = yaml.safe_load((root / "reports" / "suite.yaml").read_text())
     base = json.loads((root / "reports" / "baseline.json").read_text())
     scored = {j["name"] for j in suite["jobs"] if j["kind"] in ("eval", "synthesize", "slam", "rank")}
-    assert scored == set(base)  # every job is tracked (a rank job by its winner and top-5 figures)
+    # every job is tracked (a rank job by its winner and top-5 figures), and so is the committed detector study
+    # that .ci/run passes as a results folder (reports/study: the detector the SLAM front end loads)
+    assert "reports/study" in (root / ".ci" / "run").read_text()
+    assert scored | {"study"} == set(base)
+    assert base["study"]["winner"]["better"] == "equal" and "consistency:" + base["study"]["winner"]["value"] in base["study"]
     for name, figs in base.items():
         if name.startswith("slam/"):  # run entries: tolerances relative to the value, set from the measured spread
             assert all(f.get("rel", 0) > 0 for f in figs.values() if f["better"] != "equal"), name
             assert all("spread" in f for k, f in figs.items() if k in ("ate_rmse_m", "psnr_db")), name
+
+
+def test_measured_spread_sets_relative_tolerances_and_never_becomes_an_entry(tmp_path):
+    suite = {"jobs": [
+        {"name": "synth/tiny", "kind": "synthesize", "seq": "demo",
+         "seq_options": {"width": 48, "height": 36, "num_frames": 5}, "subframes": 3, "exposure": 1.0,
+         "noise": True, "preview": False},
+        {"name": "slam/tiny", "kind": "slam", "seq": "{work}/synth/tiny-data", "width": 48, "height": 36,
+         "threads": 1, "final_iterations": 5},
+    ]}
+    sp = tmp_path / "suite.yaml"
+    sp.write_text(yaml.safe_dump(suite))
+    work, base, spread = tmp_path / "work", tmp_path / "baseline.json", tmp_path / "spread.json"
+    assert main(["-q", "report", "--suite", str(sp), "--work", str(work), "--out", str(tmp_path / "site"),
+                 "--baseline", str(base), "--spread", str(spread), "--measure-spread", "2",
+                 "--update-baseline"]) == 0
+    s = json.loads(spread.read_text())
+    assert s["seeds"] == 2 and set(s["entries"]) == {"slam/tiny"}  # the slam job ran on its synthesized input
+    ate = s["entries"]["slam/tiny"]["ate_rmse_m"]
+    assert ate["n"] == 2 and len(ate["values"]) == 2
+    b = json.loads(base.read_text())
+    assert set(b) == {"synth/tiny", "slam/tiny"}  # the seeded reruns are not leaderboard entries
+    want = max(rep.REL_FLOOR, rep.K_SPREAD * ate["spread"] / abs(b["slam/tiny"]["ate_rmse_m"]["value"]))
+    assert b["slam/tiny"]["ate_rmse_m"]["rel"] == pytest.approx(want, abs=1e-4)
+    assert not (work / "spread").exists() and (tmp_path / "work-spread" / "s1").is_dir()

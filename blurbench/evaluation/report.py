@@ -471,17 +471,24 @@ def run_suite(suite_path: str | Path, work_dir: str | Path, shared_data: str | P
 
 def measure_spread(suite_path: str | Path, work_dir: str | Path, seeds: int = 3,
                    shared_data: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
-    """Rerun the suite's ``slam`` jobs with seeds ``0 .. seeds-1`` (into ``work_dir/s<k>``) and return, per entry and
-    tracked figure, ``{"mean", "spread" (sample std), "n", "values"}`` — the run-to-run spread the baseline's
-    relative tolerances come from."""
+    """Rerun the suite's ``slam`` jobs with seeds ``0 .. seeds-1`` (into ``work_dir/s<k>``, with the ``synthesize``
+    jobs whose outputs they read) and return, per ``slam`` entry and tracked figure, ``{"mean", "spread" (sample
+    std), "n", "values"}`` — the run-to-run spread the baseline's relative tolerances come from. ``work_dir`` must
+    not lie inside a folder the leaderboard collects (these runs are not entries)."""
     import numpy as np
+    import yaml
 
     if seeds < 2:
         raise ConfigError("measuring a spread needs at least 2 seeds")
+    jobs = (yaml.safe_load(Path(suite_path).read_text()) or {}).get("jobs") or []
+    slam_names = {j.get("name") for j in jobs if j.get("kind") == "slam"}
     per: dict[str, dict[str, list[float]]] = {}
     for k in range(seeds):
-        run_suite(suite_path, Path(work_dir) / f"s{k}", shared_data, progress=progress, seed=k, kinds=("slam",))
+        run_suite(suite_path, Path(work_dir) / f"s{k}", shared_data, progress=progress, seed=k,
+                  kinds=("synthesize", "slam"))
         for e in collect([Path(work_dir) / f"s{k}"]):
+            if e.name not in slam_names:
+                continue
             m = _flat(e.metrics)
             for fig in TRACKED:
                 v = m.get(fig)

@@ -9,9 +9,9 @@ Suites (:data:`SUITES`)
     bursts (10 of every 30 input frames, the burst phase drawn from the seed; blur paths up to ~40 px at 640×480),
     with Poisson–Gaussian noise and the depth integrated over the exposure. The sharp-input control is the same
     frames with no exposure (the same noise). Its ATE is reported after a Sim(3) alignment beside the SE(3) one: the
-    7-Scenes depth is short of the ground truth's scale by 4.7 % (measured: the Sim(3) scale is 1.047 for every
-    configuration, depth-only ICP included), which would otherwise add an error proportional to the path length to
-    every row alike.
+    7-Scenes depth and its ground truth differ in scale by a few per cent (every row, OpenCV's odometry included,
+    measures a Sim(3) scale of 1.03–1.05: ``sim3_scale`` in the artefact), which would otherwise add an error
+    proportional to the path length to every row alike.
     ``demo`` — *synthetic*: the embedded scene along the whole fr1_desk path at 10 Hz with mixed blur and the
     Kinect-like sensor model (:mod:`blurbench.synth.sensor`); loops close on it.
 
@@ -134,7 +134,7 @@ SUITES: dict[str, Suite] = {
     "kitchen": Suite("kitchen", "semi-synthetic",
                      "7-Scenes redkitchen, real frames 130-439 at 10 Hz (stride 3), 8 ms exposures with bursts of "
                      "100 ms (10 of every 30 input frames), Poisson-Gaussian noise, depth integrated over the exposure;"
-                     " ATE after Sim(3) alignment (the data's depth is 4.7 % short of its ground truth's scale)",
+                     " ATE after Sim(3) alignment (the data's depth and ground truth differ in scale by a few per cent)",
                      KITCHEN_ROWS, 103, ate="ate_sim3_rmse_m"),
     "demo": Suite("demo", "synthetic",
                   "the embedded scene, whole fr1_desk path at 10 Hz, mixed blur (exposure uniform in [0, 33 ms]), "
@@ -455,6 +455,9 @@ def plot_suite(payload: dict[str, Any], path: Path) -> Path:
             ax.barh(k, s["mean"] * scale, xerr=s["spread"] * scale, color="#4c72b0" if r["kind"] == "ours"
                     else "#999999", alpha=0.8, capsize=3)
             ax.plot(np.asarray(s["values"]) * scale, [k] * len(s["values"]), "k.", ms=4)
+        vals = [v * scale for r in rows if r.get(f) for v in r[f]["values"]]
+        if f == "heldout_psnr_db" and vals:  # dB from zero would hide every difference worth seeing
+            ax.set_xlim(min(vals) - 1.0, max(vals) + 0.5)
         ax.set_yticks(y, names if ax is axes[0] else [""] * len(rows))
         ax.invert_yaxis()
         ax.set_xlabel(label)

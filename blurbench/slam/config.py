@@ -82,9 +82,9 @@ class SlamConfig:
                                      "observation, when the tracker reports success) or predicted (constant "
                                      "velocity, the paper's Algorithm 1)")
     keyframe_translation_m: float = _f(0.12, "new keyframe after this much translation from the last one (m; "
-                                             "0.12 instead of 0.06 with 12 instead of 6 degrees: the whole demo "
-                                             "path in 5.6 instead of 7.3 minutes; see the bench slam row 'dense "
-                                             "keyframes' for what it costs)")
+                                             "with 12 degrees rather than 0.06 m and 6 degrees: fewer keyframes, "
+                                             "so less mapping time on the demo path; the bench slam row 'dense "
+                                             "keyframes' measures what it costs)")
     keyframe_rotation_deg: float = _f(12.0, "... or this much rotation (degrees)")
     keyframe_overlap: float = _f(0.7, "... or when less than this fraction of the frame's valid pixels re-project "
                                       "into the last keyframe")
