@@ -54,8 +54,9 @@ import numpy as np
 
 from ..color import linear_to_srgb8, srgb8_to_linear
 from ..errors import ConfigError, DataFormatError, DataMissingError
-from ..geometry import extrapolate_pose, interpolate_pose, invert_T, se3_exp, se3_log
+from ..geometry import extrapolate_pose, interpolate_pose, invert_T
 from .deblur import Deblurrer, create_deblurrer, motion_blur_field
+from .exposure import exposure_relative_poses, twist_between
 
 DETECTOR_SCHEMA = "blurbench.detector.v1"
 ARNIQA_BLURRY_THRESHOLD = 0.81
@@ -667,14 +668,13 @@ def exposure_poses(T_wc_mid: np.ndarray, T_wc_prev: np.ndarray, exposure_fractio
     if not frame_interval > 0:
         raise ConfigError(f"frame_interval must be > 0, got {frame_interval}")
     Tm = np.asarray(T_wc_mid, np.float64)
-    xi = se3_log(invert_T(np.asarray(T_wc_prev, np.float64)) @ Tm)
+    xi = twist_between(T_wc_prev, Tm)
     if T_wc_next is None:
         xi = xi / float(frame_interval)
     else:
         if not next_interval > 0:
             raise ConfigError(f"next_interval must be > 0, got {next_interval}")
-        xi = (xi + se3_log(invert_T(Tm) @ np.asarray(T_wc_next, np.float64))) / (float(frame_interval) +
-                                                                                float(next_interval))
-    T_mid_start = se3_exp(-0.5 * f * xi)  # T_c_mid_c_start
-    T_mid_end = se3_exp(0.5 * f * xi)
-    return ExposurePoses(Tm @ T_mid_start, Tm.copy(), Tm @ T_mid_end, invert_T(T_mid_start), invert_T(T_mid_end))
+        xi = (xi + twist_between(Tm, T_wc_next)) / (float(frame_interval) + float(next_interval))
+    T_c_start_c_mid, T_c_end_c_mid = exposure_relative_poses(xi, f)
+    return ExposurePoses(Tm @ invert_T(T_c_start_c_mid), Tm.copy(), Tm @ invert_T(T_c_end_c_mid), T_c_start_c_mid,
+                         T_c_end_c_mid)
