@@ -10,13 +10,17 @@ VENV="${VENV:-.venv}"
 PYTHON="${PYTHON:-python3}"
 
 setup() {
+  # the stamp covers what the install builds: metadata and the native kernels' build (setup.py, sources)
   local stamp="$VENV/.blurbench-installed" want
-  want="$(sha256sum pyproject.toml | cut -d' ' -f1)"
+  want="$(cat pyproject.toml setup.py blurbench/native/*.cpp blurbench/native/*.inc blurbench/native/__init__.py \
+          | sha256sum | cut -d' ' -f1)"
   if [[ -f "$stamp" && "$(cat "$stamp")" == "$want" ]]; then return 0; fi
-  echo "setting up $VENV (torch 2.13.0 first, then blurbench with its test extras)..." >&2
+  echo "setting up $VENV (torch 2.13.0 first, then blurbench with its test extras; its C++ kernels are compiled" \
+       "here, once: about 2 minutes the first time)..." >&2
   [[ -x "$VENV/bin/python" ]] || "$PYTHON" -m venv "$VENV"
-  "$VENV/bin/python" -m pip install -q --disable-pip-version-check torch==2.13.0
-  "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e '.[test]'
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check torch==2.13.0 "setuptools>=68" wheel
+  # no build isolation: the kernels are built against the torch just installed (see setup.py)
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check --no-build-isolation -e '.[test]'
   echo "$want" > "$stamp"
 }
 

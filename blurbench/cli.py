@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from . import __version__
-from .config import build_config, load_mapping, parse_set_pairs
+from .config import build_config, field_help, load_mapping, parse_set_pairs
 from .errors import BlurbenchError
 from .progress import setup_logging
 
@@ -75,7 +75,7 @@ def _add_dataclass_options(p: argparse.ArgumentParser, cls: type, group_title: s
     for f in dataclasses.fields(cls):
         if dataclasses.is_dataclass(hints[f.name]):
             if f.name in flag_sections:
-                _add_dataclass_options(p, hints[f.name], f"{f.name} options ({f.metadata.get('help', '')})",
+                _add_dataclass_options(p, hints[f.name], f"{f.name} options ({field_help(cls, f.name)})",
                                        prefix=f"{prefix}{f.name}.")
             continue
         flag = "--" + (prefix + f.name).replace(".", "-").replace("_", "-")
@@ -83,13 +83,66 @@ def _add_dataclass_options(p: argparse.ArgumentParser, cls: type, group_title: s
         shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
         if default is None and prefix:
             shown = "from the preset"
-        text = f"{f.metadata.get('help', '')} (default: {shown})".replace("%", "%%")
+        text = f"{field_help(cls, f.name)} (default: {shown})".replace("%", "%%")
         tp = hints[f.name]
         dest = f"cfg_{prefix}{f.name}"
         if tp is bool or tp == (bool | None):
             g.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=None, help=text)
         else:
             g.add_argument(flag, dest=dest, default=None, metavar=f.name.upper(), help=text)
+    if prefix:
+        return
+    from .config import format_value, iter_options
+
+    leaves = {o.key: o for o in iter_options(cls)}
+    for alias, target in (getattr(cls, "CONFIG_ALIASES", None) or {}).items():  # shortcut flags of nested options
+        o = leaves[target]
+        text = f"{o.help} (shortcut of --set {target}=...; default: {format_value(o.default)})".replace("%", "%%")
+        flag = "--" + alias.replace("_", "-")
+        if o.type is bool:
+            g.add_argument(flag, dest=f"cfg_{alias}", action=argparse.BooleanOptionalAction, default=None, help=text)
+        else:
+            g.add_argument(flag, dest=f"cfg_{alias}", default=None, metavar=alias.upper(), help=text)
+
+
+def format_options(cls: type) -> str:
+    """Every leaf option of config dataclass ``cls`` (nested sections as ``section.option``): one line
+    ``KEY  (TYPE[, one of: A|B], default: VALUE)`` each, the help text indented below it. Defaults are written the
+    way ``--set KEY=VALUE`` reads them back."""
+    import textwrap
+
+    from .config import format_value, iter_options, type_name
+
+    lines = []
+    for o in iter_options(cls):
+        allowed = f", one of: {'|'.join(map(format_value, o.choices))}" if o.choices else ""
+        lines.append(f"{o.key}  ({type_name(o.type)}{allowed}, default: {format_value(o.default)})")
+        lines += textwrap.wrap(o.help or "(no help text)", 112, initial_indent="    ", subsequent_indent="    ",
+                               break_long_words=False, break_on_hyphens=False)
+    aliases = getattr(cls, "CONFIG_ALIASES", None) or {}
+    if aliases:
+        lines += ["", "Shortcuts (also --flags; KEY=VALUE sets the nested option):"]
+        lines += [f"{a}  ->  {t}" for a, t in aliases.items()]
+    return "\n".join(lines)
+
+
+class _ListOptionsAction(argparse.Action):
+    """``--list-options``: print :func:`format_options` of ``config_cls`` and exit 0 (like ``--help``)."""
+
+    def __init__(self, option_strings, dest, config_cls: type, help: str | None = None):
+        super().__init__(option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, nargs=0, help=help)
+        self.config_cls = config_cls
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        try:
+            print(f"Options of `{parser.prog}` (--set KEY=VALUE, or KEY: VALUE in a --config file; the top-level "
+                  f"ones also as --flags):\n")
+            print(format_options(self.config_cls), flush=True)
+        except BrokenPipeError:  # piped into `head` and the like
+            import os
+
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        parser.exit(0)
 
 
 def _explicit_fields(args: argparse.Namespace) -> dict[str, Any]:
@@ -193,22 +246,22 @@ def cmd_datasets_verify(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from .config import write_config
-    from .evaluation.run import EvalConfig, evaluate, format_table, write_results
+    from .evaluation.run import EvalConfig, evaluate, format_table, run_eval
 
     cfg = _build(EvalConfig, args)
-    result = evaluate(args.est, args.gt, cfg, renders=args.renders, gt_images=args.gt_images,
-                      keyframes=args.keyframes)
+    inputs = dict(renders=args.renders, gt_images=args.gt_images, keyframes=args.keyframes)
+    if args.out:  # the library writes metrics.json, the plots and config.yaml
+        result, written = run_eval(args.est, args.gt, args.out, cfg, **inputs)
+    else:
+        result, written = evaluate(args.est, args.gt, cfg, **inputs), []
     print(format_table(result))
-    if args.out:
-        written = write_results(result, args.out, plots=cfg.plots)
-        write_config(Path(args.out) / "config.yaml", cfg, extra={"est": args.est, "gt": args.gt,
-                                                                 "renders": args.renders, "gt_images": args.gt_images})
+    if written:
         print(f"\nwrote {', '.join(p.name for p in written)} to {args.out}")
     return 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    from . import suite
     from .evaluation import report as rep
     from .io import write_json_atomic
 
@@ -218,14 +271,14 @@ def cmd_report(args: argparse.Namespace) -> int:
         if not args.suite:
             raise BlurbenchError("--measure-spread needs --suite FILE (its slam jobs are rerun with several seeds)")
         work = Path(args.work)  # the spread runs beside --work, never inside it (they are not leaderboard entries)
-        spread = rep.measure_spread(args.suite, work.with_name(work.name + "-spread"), args.measure_spread,
-                                    shared_data=args.shared_data, progress=not args.quiet)
+        spread = suite.measure_spread(args.suite, work.with_name(work.name + "-spread"), args.measure_spread,
+                                      shared_data=args.shared_data, progress=not args.quiet)
         write_json_atomic(spread_path, {"schema": "blurbench.spread.v1", "seeds": args.measure_spread,
                                         "suite": str(args.suite), "entries": spread})
         print(f"run-to-run spread of {len(spread)} entries over {args.measure_spread} seeds: {spread_path}")
     if args.suite:
         work = Path(args.work)
-        rep.run_suite(args.suite, work, shared_data=args.shared_data, progress=not args.quiet)
+        suite.run_suite(args.suite, work, shared_data=args.shared_data, progress=not args.quiet)
         folders.append(str(work))
     if not folders:
         raise BlurbenchError("nothing to report: give result folders and/or --suite FILE")
@@ -313,15 +366,8 @@ def cmd_rank_metrics(args: argparse.Namespace) -> int:
     pairs = [p for src in args.pairs for p in load_pairs(src, annotations=args.sharp_frames, max_gap_s=args.max_gap)]
     metrics = [m.strip() for m in args.metrics.split(",")] if args.metrics else None
     rank_metrics(pairs, args.out, metrics=metrics, workers=args.workers, n_boot=args.bootstrap, seed=args.seed,
-                 cache=None if args.no_cache else "default", progress=not args.quiet)
-    import yaml
-
-    from .io import write_text_atomic
-
-    write_text_atomic(Path(args.out) / "config.yaml", yaml.safe_dump(
-        {"pairs": list(args.pairs), "sharp_frames": args.sharp_frames, "max_gap_s": args.max_gap,
-         "metrics": metrics or "offline panel", "bootstrap": args.bootstrap, "seed": args.seed,
-         "workers": args.workers, "cache": not args.no_cache}, sort_keys=False))
+                 cache=None if args.no_cache else "default", progress=not args.quiet,
+                 inputs={"pairs": list(args.pairs), "sharp_frames": args.sharp_frames, "max_gap_s": args.max_gap})
     print((Path(args.out) / "ranking.md").read_text())
     print(f"wrote scores.csv, ranking.csv, ranking_by_group.csv, ranking.md, plots, detector.json and config.yaml "
           f"to {args.out}")
@@ -353,8 +399,11 @@ def cmd_bench_raster(args: argparse.Namespace) -> int:
     sizes = tuple(tuple(int(v) for v in s.lower().split("x")) for s in args.sizes.split(","))
     ns = tuple(int(v) for v in args.n.split(","))
     backends = args.backends.split(",") if args.backends else None
+    from .native import describe, kernel_status
+
+    log.info("%s", describe())
     rows = bench_raster(sizes=sizes, ns=ns, backends=backends, repeats=args.repeats)
-    out: dict[str, Any] = {"bench": "raster", "rows": rows}
+    out: dict[str, Any] = {"bench": "raster", "native_kernels": kernel_status(), "rows": rows}
     if args.mapping:
         from .raster.bench import bench_mapping
 
@@ -412,7 +461,9 @@ def cmd_bench_synth(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .synth import SynthConfig
+    # only torch-free modules here (config dataclasses, DemoInput): `blurbench --help` must start fast; each command
+    # imports what it needs when it runs (tests/test_cli_startup.py)
+    from .synth.config import SynthConfig
 
     p = argparse.ArgumentParser(prog="blurbench", description="Measure, synthesize and handle image blur in dense "
                                 "SLAM (Unblur-SLAM toolkit).")
@@ -584,10 +635,16 @@ def build_parser() -> argparse.ArgumentParser:
     sl.add_argument("--out", default=None, metavar="DIR", help="output folder (default: out/slam-<seq>)")
     sl.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out (same options)")
     sl.add_argument("--config", default=None, metavar="FILE", help="YAML or TOML file of options; nested sections "
-                                                                    "tracking:, mapping:, growth:")
+                                                                    "frontend:, tracking:, mapping:, growth:, loop:")
     sl.add_argument("--set", action="append", metavar="KEY=VALUE",
-                    help="override any option, nested ones too (e.g. --set mapping.iterations=60); repeatable")
+                    help="override any option, nested ones too (e.g. --set mapping.iterations=60); repeatable; "
+                         "--list-options prints every KEY with its type, allowed values, default and help")
     from .slam.config import SlamConfig
+
+    sl.add_argument("--list-options", action=_ListOptionsAction, config_cls=SlamConfig,
+                    help="print every option --set and --config accept (frontend.*, tracking.*, mapping.*, growth.*, "
+                         "loop.*, the top-level ones and the shortcuts) with type, allowed values, default and help, "
+                         "then exit")
 
     _add_dataclass_options(sl, SlamConfig, "SLAM options")
     sl.set_defaults(func=cmd_slam)

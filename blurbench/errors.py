@@ -40,3 +40,7 @@ class ConfigError(BlurbenchError, ValueError):
 
 class DownloadError(BlurbenchError):
     """A download failed or its checksum did not match."""
+
+
+class MissingDependencyError(BlurbenchError, ImportError):
+    """An optional package that the requested path needs is not installed; the message says what to install."""

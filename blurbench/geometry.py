@@ -12,6 +12,16 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import ConfigError
+
+RIGID_TOLERANCE = 1e-3
+"""The one tolerance of :func:`rigid_problem` / :func:`check_rigid`: the largest entry of ``|RᵀR − I|`` (and of the
+bottom row's difference from ``0 0 0 1``) with which a matrix still counts as a rigid transform. Pose files written
+with 6–9 significant digits carry ~1e-6 (7-Scenes, ScanNet and Replica 4×4 matrices ~1e-5), a chain of float32
+products far less than 1e-3; a matrix further off is not a rotation that rounding explains but a wrong one (a
+scale, a shear, a transposed block). What passes is projected onto SO(3) where it is stored
+(:func:`check_rigid` with ``project=True``)."""
+
 
 def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
     """``[..., 4]`` quaternions ``(qx, qy, qz, qw)`` -> ``[..., 3, 3]`` rotation matrices (normalises ``q``)."""
@@ -247,3 +257,64 @@ def nearest_rotation(M: np.ndarray) -> np.ndarray:
     U, _, Vt = np.linalg.svd(np.asarray(M, dtype=np.float64))
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
     return U @ D @ Vt
+
+
+def rigid_problem(T: np.ndarray) -> str | None:
+    """Why ``T`` is not a rigid transform within :data:`RIGID_TOLERANCE`, or None when it is.
+
+    ``T``: ``[4, 4]`` (bottom row ``0 0 0 1``), ``[3, 4]`` (``[R | t]``) or ``[3, 3]`` (a rotation), or a stack of
+    them ``[..., 4, 4]`` (the message then names the first offending entry). Checked in this order: finite values
+    (NaN / Inf), the bottom row, ``max |RᵀR − I|``, ``det R > 0`` (not a reflection)."""
+    try:
+        A = np.asarray(T, dtype=np.float64)
+    except (TypeError, ValueError):
+        return f"not a numeric array ({type(T).__name__})"
+    if A.ndim < 2 or A.shape[-2:] not in ((4, 4), (3, 4), (3, 3)):
+        return f"shape {A.shape} is not [4, 4], [3, 4] or [3, 3]"
+    flat = A.reshape((-1,) + A.shape[-2:])
+
+    def at(i: int) -> str:
+        return "" if A.ndim == 2 else f" at entry {tuple(int(v) for v in np.unravel_index(i, A.shape[:-2]))}"
+
+    bad = np.nonzero(~np.isfinite(flat).all(axis=(1, 2)))[0]
+    if bad.size:
+        return f"non-finite value (NaN or Inf){at(int(bad[0]))}"
+    if A.shape[-2:] == (4, 4):
+        row_dev = np.abs(flat[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
+        bad = np.nonzero(row_dev > RIGID_TOLERANCE)[0]
+        if bad.size:
+            i = int(bad[0])
+            return f"last row is {' '.join(f'{v:g}' for v in flat[i, 3])}, not 0 0 0 1{at(i)}"
+    R = flat[:, :3, :3]
+    err = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+    bad = np.nonzero(err > RIGID_TOLERANCE)[0]
+    if bad.size:
+        i = int(bad[0])
+        return f"rotation is not orthonormal (max |RᵀR − I| = {err[i]:.2e} > {RIGID_TOLERANCE:g}){at(i)}"
+    det = np.linalg.det(R)
+    bad = np.nonzero(det < 0)[0]
+    if bad.size:
+        i = int(bad[0])
+        return f"rotation part is a reflection (determinant {det[i]:.6f}){at(i)}"
+    return None
+
+
+def check_rigid(T: np.ndarray, what: str, project: bool = False) -> np.ndarray:
+    """``T`` as a float64 copy after :func:`rigid_problem`; :class:`~blurbench.errors.ConfigError` ``"<what> is not
+    a rigid transform: <why>"`` otherwise (``what`` names the value and where it was given, e.g.
+    ``"PoseGraph: node 3 pose"``).
+
+    project: replace the rotation by its projection onto SO(3) (:func:`nearest_rotation`) and a ``[4, 4]``'s bottom
+    row by exactly ``0 0 0 1``, so that what is stored is exactly rigid (for values that are kept, chained or read
+    from files); off, the values are returned unchanged."""
+    problem = rigid_problem(T)
+    if problem is not None:
+        raise ConfigError(f"{what} is not a rigid transform: {problem}")
+    A = np.array(T, dtype=np.float64)
+    if project:
+        flat = A.reshape((-1,) + A.shape[-2:])
+        for k in range(flat.shape[0]):
+            flat[k, :3, :3] = nearest_rotation(flat[k, :3, :3])
+            if flat.shape[-2:] == (4, 4):
+                flat[k, 3] = (0.0, 0.0, 0.0, 1.0)
+    return A

@@ -15,10 +15,12 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
-import cv2
 import numpy as np
 
 from .errors import DataFormatError, DataMissingError
+from .lazy import lazy_module
+
+cv2 = lazy_module("cv2")  # imported when an image is first read or written (trajectory I/O does not need it)
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DataFormatError, DataMissingError
-from .geometry import pose_from_tum, pose_to_tum
+from .geometry import pose_from_tum, pose_to_tum, rigid_problem
 from .io import write_text_atomic
 
 log = logging.getLogger(__name__)
@@ -132,10 +132,17 @@ def format_tum_rows(timestamps_s: np.ndarray, T_wc: np.ndarray) -> list[str]:
 
 def write_tum_trajectory(path: str | Path, timestamps_s: np.ndarray, T_wc: np.ndarray,
                          header: str = "timestamp tx ty tz qx qy qz qw") -> None:
-    """Write ``T_wc [N, 4, 4]`` at ``timestamps_s [N]`` as a TUM trajectory (atomically)."""
-    T_wc = np.asarray(T_wc)
-    if not np.all(np.isfinite(T_wc)):
-        raise ValueError("refusing to write a trajectory with NaN/Inf poses")
+    """Write ``T_wc [N, 4, 4]`` at ``timestamps_s [N]`` as a TUM trajectory (atomically). Every pose must be rigid
+    (:func:`blurbench.geometry.rigid_problem`: finite, orthonormal rotation): a ``ValueError`` names the first one
+    that is not, by index and timestamp."""
+    T_wc = np.asarray(T_wc, dtype=np.float64)
+    if T_wc.ndim != 3 or T_wc.shape[1:] != (4, 4) or len(T_wc) != len(np.atleast_1d(timestamps_s)):
+        raise ValueError(f"T_wc must be [N, 4, 4] with N = len(timestamps_s), got {T_wc.shape} for "
+                         f"{len(np.atleast_1d(timestamps_s))} timestamps ({path})")
+    if len(T_wc) and rigid_problem(T_wc) is not None:
+        i = next(k for k, T in enumerate(T_wc) if rigid_problem(T) is not None)
+        raise ValueError(f"refusing to write {path}: pose {i} (t = {float(np.atleast_1d(timestamps_s)[i]):.6f} s) is "
+                         f"not a rigid transform: {rigid_problem(T_wc[i])}")
     written = np.round(np.asarray(timestamps_s, dtype=np.float64), 6)
     if len(written) > 1 and np.any(np.diff(written) <= 0):
         raise ValueError(f"timestamps must increase by at least 1 µs (the TUM files' resolution) to write {path}")

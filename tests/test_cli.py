@@ -61,6 +61,77 @@ def test_every_command_and_subcommand_prints_help(capsys):
         assert out.startswith("usage: blurbench " + " ".join(cmd)), cmd
 
 
+def _leaf_fields(cls, prefix=""):
+    """``{"section.option": (owning dataclass, field)}`` of every leaf field of a nested config dataclass."""
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    out = {}
+    for f in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(hints[f.name]):
+            out.update(_leaf_fields(hints[f.name], f"{prefix}{f.name}."))
+        else:
+            out[prefix + f.name] = (cls, f)
+    return out
+
+
+def test_slam_list_options_covers_every_nested_option():
+    """``slam --list-options`` prints every leaf of SlamConfig (tracking.*, mapping.*, growth.*, loop.* and the
+    top-level ones) with its type, allowed values, default and the field's help text; the printed default, given
+    back through ``--set``, is SlamConfig()'s; exit 0."""
+    import re
+
+    from blurbench.config import build_config, parse_set_pairs
+    from blurbench.slam.config import SlamConfig
+
+    r = run_cli("slam", "--list-options")
+    assert r.returncode == 0, r.stderr
+    entries, key = {}, None
+    body, _, shortcuts = r.stdout.partition("\n\nShortcuts")
+    for line in body.splitlines()[2:]:
+        m = re.fullmatch(r"(\S+)  \((.*), default: (.*)\)", line)
+        if m:
+            key = m.group(1)
+            entries[key] = {"type": m.group(2), "default": m.group(3), "help": []}
+        else:
+            assert line.startswith("    ") and key, line
+            entries[key]["help"].append(line.strip())
+    leaves = _leaf_fields(SlamConfig)
+    assert set(entries) == set(leaves)
+    assert len(leaves) > 100 and {"tracking.levels", "mapping.iterations", "growth.stride", "loop.backend",
+                                  "width", "frontend.blur_handling", "frontend.richardson_lucy.iterations"} <= set(leaves)
+    from blurbench.slam.config import SLAM_ALIASES
+
+    assert all(f"\n{a}  ->  {t}" in shortcuts for a, t in SLAM_ALIASES.items())  # the shortcuts, listed after
+    defaults = SlamConfig()
+    for k, (cls, f) in leaves.items():
+        e = entries[k]
+        shown = re.sub(r" \[frontend\.deblurrer=\w+ only\]$", "", " ".join(e["help"]))  # a deblurrer's own option
+        assert e["help"] and shown == " ".join(f.metadata["help"].split()), k  # help: one source
+        # the default as printed, set back through --set, is the dataclass default
+        rebuilt = build_config(SlamConfig, parse_set_pairs([f"{k}={e['default']}"]))
+        obj_new, obj_old = rebuilt, defaults
+        for part in k.split("."):
+            obj_new, obj_old = getattr(obj_new, part), getattr(obj_old, part)
+        assert obj_new == obj_old and type(obj_new) is type(obj_old), (k, e["default"], obj_old)
+        if "choices" in f.metadata:
+            assert f"one of: {'|'.join(f.metadata['choices'])}" in e["type"], k
+            assert getattr(cls(), f.name) in f.metadata["choices"], k  # the default is one of them
+    assert entries["tracking.kernel"]["type"] == "str, one of: huber|student_t"
+    assert entries["tracking.iterations"] == {**entries["tracking.iterations"], "type": "tuple[int, ...]",
+                                              "default": "10,15,20"}
+    assert entries["max_frames"]["type"] == "int | None" and entries["max_frames"]["default"] == "none"
+
+
+def test_slam_help_points_at_list_options(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["slam", "--help"])
+    assert e.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--list-options prints every KEY" in text and "--list-options print every option" in text
+
+
 def test_synthesize_help_lists_the_sensor_model(capsys):
     with pytest.raises(SystemExit):
         main(["synthesize", "--help"])

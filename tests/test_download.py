@@ -22,7 +22,7 @@ import pytest
 from blurbench.datasets import download as dl
 from blurbench.datasets.catalog import NamedSequence, fetch_command, sequence_dir
 from blurbench.datasets.download import (download_file, download_sequence, extract_archive, verify_sequence)
-from blurbench.errors import DataFormatError, DataMissingError, DownloadError
+from blurbench.errors import BlurbenchError, DataFormatError, DataMissingError, DownloadError
 
 SEQ = "rgbd_dataset_freiburg1_xyz"
 TIMEOUT_S = 5
@@ -357,10 +357,46 @@ def test_path_traversal_rejected_zip(tmp_path, evil):
             link.external_attr = (stat.S_IFLNK | 0o777) << 16
             zf.writestr(link, "../../evil.txt")
     dest_parent = tmp_path / "data"
-    with pytest.raises(DataFormatError, match="path traversal" if evil == "dotdot" else "points outside"):
+    # zip members are written by zipfile, which has no links: a symbolic-link member is refused whatever it names
+    with pytest.raises(DataFormatError, match="path traversal" if evil == "dotdot" else "symbolic link; refusing"):
         extract_archive(archive, dest_parent, SEQ)
     assert list(dest_parent.iterdir()) == []
     assert not (tmp_path / "evil.txt").exists()
+
+
+def test_links_inside_the_archive_are_kept(tmp_path):
+    archive = _tar_with(tmp_path / "ok.tgz", [("file", f"{SEQ}/rgb/1.png", b"png"), ("sym", f"{SEQ}/latest.png",
+                                              "rgb/1.png"), ("hard", f"{SEQ}/copy.png", f"{SEQ}/rgb/1.png")])
+    out = extract_archive(archive, tmp_path / "data", SEQ)
+    assert (out / "latest.png").is_symlink() and (out / "latest.png").read_bytes() == b"png"
+    assert (out / "copy.png").read_bytes() == b"png"
+
+
+@pytest.mark.parametrize("kind", ["fifo", "chardev", "updir-link"])
+def test_special_members_and_updir_links_rejected_tar(tmp_path, kind):
+    archive = tmp_path / "special.tgz"
+    with tarfile.open(archive, "w:gz") as tf:
+        ti = tarfile.TarInfo(f"{SEQ}/rgb.txt")
+        ti.size = 1
+        tf.addfile(ti, io.BytesIO(b"x"))
+        if kind == "updir-link":  # stays inside the archive, but '..' link targets are refused outright
+            ti = tarfile.TarInfo(f"{SEQ}/sub/link")
+            ti.type, ti.linkname = tarfile.SYMTYPE, "../rgb.txt"
+        else:
+            ti = tarfile.TarInfo(f"{SEQ}/dev")
+            ti.type = tarfile.FIFOTYPE if kind == "fifo" else tarfile.CHRTYPE
+        tf.addfile(ti)
+    dest_parent = tmp_path / "data"
+    with pytest.raises(DataFormatError, match="refusing"):
+        extract_archive(archive, dest_parent, SEQ)
+    assert list(dest_parent.iterdir()) == []
+
+
+def test_tar_extraction_needs_the_data_filter(tmp_path, monkeypatch, tum_tgz):
+    monkeypatch.delattr(dl.tarfile, "data_filter")  # as on Python < 3.11.4
+    with pytest.raises(BlurbenchError, match=r"Python >= 3\.11\.4"):
+        extract_archive(tum_tgz, tmp_path / "data", SEQ)
+    assert list((tmp_path / "data").iterdir()) == []
 
 
 def test_existing_destination_not_overwritten(server, tum_tgz, tmp_path):

@@ -405,3 +405,32 @@ def test_look_at_world_up_points_image_up():
 def test_look_at_along_z_with_up_minus_y_is_identity():
     # an OpenCV camera at the origin looking down +z with world up = -y is the identity pose
     np.testing.assert_allclose(look_at([0, 0, 0], [0, 0, 1], [0, -1, 0]), np.eye(4), atol=1e-15)
+
+
+def test_one_rigid_validator_with_one_tolerance(rng):
+    from blurbench.errors import ConfigError
+    from blurbench.geometry import RIGID_TOLERANCE, check_rigid, rigid_problem
+
+    T = make_T(random_rotations(rng, 1)[0].as_matrix(), np.array([1.0, -2.0, 0.5]))
+    assert rigid_problem(T) is None and rigid_problem(T[:3]) is None and rigid_problem(T[:3, :3]) is None
+    # a rotation off by rounding (files carry ~1e-6) passes, and projecting makes it exactly rigid
+    noisy = T.copy()
+    noisy[:3, :3] += 0.3 * RIGID_TOLERANCE * rng.standard_normal((3, 3)) / 3
+    assert rigid_problem(noisy) is None
+    P = check_rigid(noisy, "test", project=True)
+    assert np.abs(P[:3, :3].T @ P[:3, :3] - np.eye(3)).max() < 1e-12 and np.array_equal(P[3], [0, 0, 0, 1])
+    np.testing.assert_array_equal(check_rigid(noisy, "test"), noisy)  # without project: unchanged
+    bad = {"non-finite": T * np.where(np.arange(16).reshape(4, 4) == 5, np.nan, 1.0),
+           "last row": T + np.diag([0, 0, 0, 0.5]),
+           "not orthonormal": T @ np.diag([1.1, 1, 1, 1]),
+           "reflection": T @ np.diag([-1.0, 1, 1, 1]),
+           "shape": np.eye(3, 5)}
+    for why, M in bad.items():
+        assert why in rigid_problem(M), (why, rigid_problem(M))
+        with pytest.raises(ConfigError, match=f"PoseGraph: node 7 is not a rigid transform: .*{why}"):
+            check_rigid(M, "PoseGraph: node 7")
+    # a stack names its first offending entry
+    stack = np.repeat(T[None], 4, axis=0)
+    stack[2, 0, 3] = np.inf
+    assert rigid_problem(stack) == "non-finite value (NaN or Inf) at entry (2,)"
+    assert rigid_problem(stack[:2]) is None

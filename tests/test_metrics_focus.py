@@ -276,3 +276,13 @@ if __name__ == "__main__":  # per-metric timings on a 640x480 grey image (not a 
             ts.append(time.perf_counter() - t0)
         print(f"{spec.name:5s} ({','.join(spec.aliases)}): min {1e3 * min(ts):6.2f} ms, "
               f"median {1e3 * float(np.median(ts)):6.2f} ms")
+
+
+def test_lapv_border_rules(grey):
+    """``border="reflect101"`` is OpenCV's ``Laplacian(ksize=1).var()`` over the whole image (the SLAM deblurring
+    success test of the authors); the default keeps the valid region, like every operator here."""
+    full = cv2.Laplacian(grey, cv2.CV_64F, ksize=1)
+    assert focus.laplacian_variance(grey, border="reflect101") == pytest.approx(full.var(), rel=1e-12)
+    assert focus.laplacian_variance(grey) == pytest.approx(full[1:-1, 1:-1].var(), rel=1e-12)
+    with pytest.raises(ValueError, match="border"):
+        focus.laplacian_variance(grey, border="zero")

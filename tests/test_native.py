@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -65,6 +69,7 @@ def test_failed_build_falls_back_with_a_warning(monkeypatch, caplog):
 
     native.load.cache_clear()
     monkeypatch.setattr(ce, "load", broken)
+    monkeypatch.setenv("BLURBENCH_NATIVE", "jit")  # past the library built at install, to the compiler
     try:
         with caplog.at_level(logging.WARNING, logger="blurbench.native"):
             assert native.load() is None
@@ -88,3 +93,53 @@ def test_disabled_by_environment(monkeypatch):
         assert native.load() is None
     finally:
         native.load.cache_clear()
+
+
+def test_the_install_built_every_kernel_and_it_is_what_runs():
+    """``pip install`` (setup.py) compiles the kernels; nothing is compiled at first use. An install made with
+    BLURBENCH_BUILD_NATIVE=0 is the one case without them."""
+    if os.environ.get("BLURBENCH_BUILD_NATIVE") == "0":
+        pytest.skip("installed with BLURBENCH_BUILD_NATIVE=0")
+    for k in native.KERNELS.values():
+        assert native.prebuilt_path(k).is_file(), f"{native.prebuilt_path(k)} was not built at install"
+    status = native.kernel_status()
+    assert set(status) == set(native.KERNELS)
+    assert all(v.startswith("prebuilt at install") for v in status.values()), status
+    assert native.load_raster().tile_isa() in status["raster"]
+    assert "native kernels: splat prebuilt" in native.describe()
+
+
+def test_without_a_matching_prebuilt_library_the_kernel_is_compiled_at_first_use(monkeypatch, tmp_path):
+    """The order: prebuilt, else the JIT compiler (into the cache), else the torch path."""
+    import torch.utils.cpp_extension as ce
+
+    calls = []
+
+    def fake_compile(name, sources, build_directory, **kw):
+        calls.append((name, build_directory))
+        return "compiled module"
+
+    monkeypatch.setattr(native, "prebuilt_path", lambda k: tmp_path / "absent.so")
+    monkeypatch.setattr(ce, "load", fake_compile)
+    monkeypatch.setenv("BLURBENCH_CACHE", str(tmp_path / "cache"))
+    saved = dict(native._STATUS)
+    native.load.cache_clear()
+    try:
+        assert native.load() == "compiled module"
+        assert calls == [(native.module_name(native.KERNELS["splat"]), str(tmp_path / "cache" / "torch_extensions"))]
+        assert native._STATUS["splat"].startswith("compiled at first use")
+    finally:
+        native.load.cache_clear()
+        native._STATUS.clear()
+        native._STATUS.update(saved)
+
+
+def test_setup_fails_loudly_when_torch_cannot_be_imported():
+    """An isolated build (no torch in the build environment) stops with the way to install, not silently
+    without kernels."""
+    root = Path(native.__file__).resolve().parents[2]
+    code = ("import sys, runpy; sys.modules['torch'] = None; sys.argv = ['setup.py', 'build_ext'];"
+            f"runpy.run_path({str(root / 'setup.py')!r}, run_name='__main__')")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=120)
+    assert r.returncode != 0
+    assert "--no-build-isolation" in r.stderr and "BLURBENCH_BUILD_NATIVE=0" in r.stderr

@@ -12,6 +12,7 @@ from blurbench.cli import main
 from blurbench.datasets import open_sequence
 from blurbench.errors import DataMissingError
 from blurbench.metrics import REGISTRY, register_metric
+from blurbench.metrics.detector import DetectorFile
 from blurbench.metrics.rank import load_pairs, rank_metrics
 from blurbench.metrics.scoring import score_files
 from blurbench.synth import SynthConfig, synthesize
@@ -62,6 +63,8 @@ def test_rank_metrics_outputs(pairs_dir, tmp_path):
     det = json.loads((out / "detector.json").read_text())
     assert det["metric"] in ("test_lapvar", "test_inverted") and det["calibration"]["pairs"] == 8
     assert 0.5 <= det["calibration"]["balanced_accuracy"] <= 1 and 0 <= det["calibration"]["auc"] <= 1
+    spec = DetectorFile.load(out / "detector.json")  # written through the format's owner: loads and re-writes as is
+    assert spec.to_json() == (out / "detector.json").read_text() and spec.data == ("demo",)
     groups = {r["group"] for r in csv.DictReader(open(out / "ranking_by_group.csv"))}
     assert any(g.startswith("blur_type=") for g in groups)
     md = (out / "ranking.md").read_text()

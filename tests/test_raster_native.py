@@ -213,6 +213,7 @@ def test_failed_build_warns_and_env_disables(monkeypatch, caplog):
     try:
         with monkeypatch.context() as m:
             m.setattr(ce, "load", broken)
+            m.setenv("BLURBENCH_NATIVE", "jit")  # past the library built at install, to the compiler
             with caplog.at_level(logging.WARNING, logger="blurbench.native"):
                 assert native.load_raster() is None
             assert "raster kernel could not be built" in caplog.text and "simulated compiler failure" in caplog.text

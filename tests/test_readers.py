@@ -1,4 +1,4 @@
-"""Tests of the dataset readers in ``blurbench.datasets.readers``.
+"""Tests of the dataset readers (one module per family under ``blurbench.datasets``, re-exported by ``.readers``).
 
 The 7-Scenes flat reader runs on the real frames in /work/shared/data/7scenes_redkitchen (skipped when absent);
 every other layout is written by the tests in ``tmp_path`` with known poses, intrinsics and pixel values.
@@ -212,6 +212,25 @@ def test_7scenes_malformed_pose(tmp_path, text, why):
     with pytest.raises(DataFormatError, match=why) as e:
         open_sequence(root, intrinsics=SMALL_K)
     assert "frame-000001.pose.txt" in str(e.value)
+
+
+def test_pose_files_use_the_geometry_rigid_validator(tmp_path):
+    """Pose files are judged by geometry.rigid_problem at geometry.RIGID_TOLERANCE (the package's one validator):
+    a rotation off by half the tolerance is read and projected onto SO(3); twice the tolerance is a DataFormatError
+    naming file and line, with geometry's reason."""
+    from blurbench.geometry import RIGID_TOLERANCE, rigid_problem
+
+    T = make_T(rotation_exp(np.array([0.2, -0.1, 0.3])), np.array([0.5, 0.1, -0.2]))
+    near, far = T.copy(), T.copy()
+    near[0, 0] += 0.5 * RIGID_TOLERANCE / 2  # |RᵀR − I| ≈ 2 R00 ε on the diagonal entry: half the tolerance
+    far[0, 0] += 2.0 * RIGID_TOLERANCE / 2
+    assert rigid_problem(near) is None and rigid_problem(far) is not None
+    write_matrix(tmp_path / "near.txt", near)
+    assert_pose_close(R.read_pose_file(tmp_path / "near.txt"), T, atol=RIGID_TOLERANCE)
+    (tmp_path / "traj.txt").write_text(pose_line(T) + "\n" + pose_line(far) + "\n")
+    with pytest.raises(DataFormatError, match="line 2") as e:
+        R.read_pose_lines(tmp_path / "traj.txt")
+    assert "traj.txt" in str(e.value) and rigid_problem(far) in str(e.value)
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -593,3 +612,112 @@ def test_readers_open_lazily(tmp_path, monkeypatch):
         seq = open_sequence(tmp_path / name)
         assert seq.format == fmt
     assert counter.calls == 0
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# layout checks: each family's verify accepts exactly what its reader reads
+
+
+def _verify(fmt: str, path: Path, rgb_frames: int | None = None):
+    from blurbench.datasets import READERS
+
+    checks = READERS[fmt].verify(path, rgb_frames=rgb_frames)
+    return all(c[1] for c in checks), checks
+
+
+def _write_7scenes_frames(folder: Path, n: int, ext: str) -> None:
+    folder.mkdir(parents=True)
+    for i in range(n):
+        write_image(folder / f"frame-{i:06d}.color.png", solid(6, 8, (i, 0, 0)))
+        if ext != "png":
+            (folder / f"frame-{i:06d}.color.png").rename(folder / f"frame-{i:06d}.color.{ext}")
+        write_image(folder / f"frame-{i:06d}.depth.png", np.full((6, 8), 1000, np.uint16))
+        write_matrix(folder / f"frame-{i:06d}.pose.txt", np.eye(4))
+
+
+@needs_redkitchen
+def test_7scenes_verify_accepts_the_real_jpeg_frames(tmp_path):
+    # the redkitchen copy holds frame-XXXXXX.color.jpg (the official archives: .color.png); both are read
+    ok, checks = _verify("7scenes", REDKITCHEN, rgb_frames=500)
+    assert ok, checks
+    assert len(open_sequence(REDKITCHEN)) == 500
+    assert any("500 colour frames (frame-*.color.jpg)" in c[2] for c in checks)
+    # through the catalog entry, as `datasets verify 7scenes_redkitchen` runs it
+    from blurbench.datasets import find_named
+    from blurbench.datasets.download import verify_sequence
+
+    (tmp_path / "7scenes").mkdir()
+    (tmp_path / "7scenes" / "redkitchen").symlink_to(REDKITCHEN)
+    rep = verify_sequence(find_named("7scenes_redkitchen"), tmp_path)
+    assert rep.ok, rep.summary()
+
+
+@pytest.mark.parametrize("ext", ["png", "jpg", "jpeg", "JPG"])
+@pytest.mark.parametrize("layout", ["flat", "scene"])
+def test_7scenes_verify_matches_the_reader(tmp_path, ext, layout):
+    if layout == "flat":
+        root = tmp_path / "flat"
+        _write_7scenes_frames(root, 3, ext)
+        expected = {"flat": 3}
+    else:
+        root = tmp_path / "chess"
+        _write_7scenes_frames(root / "seq-01", 3, ext)
+        _write_7scenes_frames(root / "seq-02", 2, ext)
+        expected = {"seq-01": 3, "seq-02": 2}
+    read = {}
+    for sub, n in expected.items():
+        seq = open_sequence(root, intrinsics=SMALL_K, **({} if layout == "flat" else {"sequence": sub}))
+        read[sub] = len(seq)
+        assert seq.has_depth and seq.has_poses
+    assert read == expected
+    ok, checks = _verify("7scenes", root, rgb_frames=sum(expected.values()))
+    assert ok, checks
+    counted = {name: int(detail.split()[0]) for name, _, detail in checks if name in expected}
+    assert counted == read
+
+    # what the reader does not read as a frame is not counted either; a frame without depth or pose fails
+    first = root if layout == "flat" else root / "seq-01"
+    (first / "frame-000099.color.bmp").write_bytes(b"BM")
+    assert _verify("7scenes", root, rgb_frames=sum(expected.values()))[0]
+    (first / "frame-000001.depth.png").unlink()
+    ok, checks = _verify("7scenes", root)
+    assert not ok and any("frame-000001.depth.png" in c[2] for c in checks if not c[1])
+
+
+def test_7scenes_verify_failures(tmp_path):
+    scene = tmp_path / "fire"
+    _write_7scenes_frames(scene / "seq-01", 2, "png")
+    (scene / "seq-02").mkdir()  # the reader skips it; a verification reports it
+    ok, checks = _verify("7scenes", scene)
+    assert not ok and ("seq-02", False, "no frame-XXXXXX.color.{png,jpg} files") in checks
+    (scene / "seq-02").rmdir()
+    (scene / "seq-03.zip").write_bytes(b"PK")  # an inner archive left unextracted
+    ok, checks = _verify("7scenes", scene)
+    assert not ok and "seq-03.zip" in dict((c[0], c[2]) for c in checks)["seq-XX folders"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert not _verify("7scenes", empty)[0]
+    assert not _verify("7scenes", scene, rgb_frames=3)[0]  # 2 frames, the catalog expects 3
+
+
+def test_other_families_verify_what_their_readers_read(tmp_path):
+    _build_replica(tmp_path / "rep", n=3, cam={"w": 8, "h": 6})
+    _build_replica_blurry(tmp_path / "rb", N=4, n_blurry=5, extra_blur=None)
+    _build_scannet(tmp_path / "sn", n=4)
+    _build_llff(tmp_path / "ll", n=5)
+    cases = (("rep", "replica", {"intrinsics": Intrinsics(8, 6, 5.0, 5.0, 3.5, 2.5)}), ("rb", "replica_blurry", {}),
+             ("sn", "scannet", {}), ("ll", "llff", {}))
+    for name, fmt, opts in cases:
+        n = len(open_sequence(tmp_path / name, **opts))
+        ok, checks = _verify(fmt, tmp_path / name, rgb_frames=n)
+        assert ok, (fmt, checks)
+        assert not _verify(fmt, tmp_path / name, rgb_frames=n + 1)[0], fmt
+    # one file the reader would need, removed: the check fails and names it
+    (tmp_path / "rep" / "results" / "depth000001.png").unlink()
+    (tmp_path / "sn" / "pose" / "2.txt").unlink()
+    (tmp_path / "ll" / "images" / "IMG_0004.png").unlink()
+    (tmp_path / "rb" / "results" / "rgb" / "rgb_6.png").unlink()  # the middle render of blurry frame 1
+    for name, fmt, needle in (("rep", "replica", "depth000001.png"), ("sn", "scannet", "2.txt"),
+                              ("ll", "llff", "4 images for 5 poses"), ("rb", "replica_blurry", "rgb_6")):
+        ok, checks = _verify(fmt, tmp_path / name)
+        assert not ok and any(needle in c[2] for c in checks if not c[1]), (fmt, checks)

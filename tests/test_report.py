@@ -150,3 +150,21 @@ def test_measured_spread_sets_relative_tolerances_and_never_becomes_an_entry(tmp
     want = max(rep.REL_FLOOR, rep.K_SPREAD * ate["spread"] / abs(b["slam/tiny"]["ate_rmse_m"]["value"]))
     assert b["slam/tiny"]["ate_rmse_m"]["rel"] == pytest.approx(want, abs=1e-4)
     assert not (work / "spread").exists() and (tmp_path / "work-spread" / "s1").is_dir()
+
+
+def test_suite_files_are_checked_before_any_job_runs(tmp_path):
+    from blurbench import suite as S
+    from blurbench.errors import ConfigError
+
+    p = tmp_path / "suite.yaml"
+    p.write_text(yaml.safe_dump({"jobs": [{"name": "a", "kind": "eval", "est": "x", "gt": "y", "data_kind": "real"}]}))
+    (job,) = S.load_suite(p)
+    assert (job.name, job.kind, job.data_kind, job.options) == ("a", "eval", "real", {"est": "x", "gt": "y"})
+    for jobs, msg in (([{"name": "a", "kind": "evaluate"}], "job a: unknown kind 'evaluate'"),
+                      ([{"kind": "eval"}], "job 1 needs a 'name' and a 'kind'"), ({"a": 1}, "a list 'jobs'")):
+        p.write_text(yaml.safe_dump({"jobs": jobs}))
+        with pytest.raises(ConfigError, match=msg):
+            S.run_suite(p, tmp_path / "work")
+        assert not (tmp_path / "work").exists()
+    with pytest.raises(ConfigError, match="suite file not found"):
+        S.load_suite(tmp_path / "nope.yaml")

@@ -14,6 +14,7 @@ import torch
 from blurbench.color import linear_to_srgb8, srgb8_to_linear
 from blurbench.errors import ConfigError, DataFormatError, DataMissingError
 from blurbench.geometry import invert_T, make_T, rotation_exp
+from blurbench.motion import exposure_instants
 from blurbench.slam import deblur as D
 from blurbench.slam.frontend import laplacian_ratio
 
@@ -58,7 +59,7 @@ def test_field_pure_rotation_about_z_is_a_rotation_about_the_principal_point():
     assert field.shape == (S, H, W, 2) and field.dtype == np.float32
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
     cx, cy = K[0, 2], K[1, 2]
-    for s, u in enumerate(D.subframe_instants(S)):
+    for s, u in enumerate(exposure_instants(S)):
         phi = -a * (1 - 2 * u)  # T_c_mid_c_s = Rz(phi): the sub-camera's pixel ray seen from the mid camera
         ex = cx + math.cos(phi) * (xs - cx) - math.sin(phi) * (ys - cy)
         ey = cy + math.sin(phi) * (xs - cx) + math.cos(phi) * (ys - cy)
@@ -78,13 +79,13 @@ def test_field_pure_translation_along_x_is_disparity_over_depth_with_median_fall
     T_end = make_T(np.eye(3), np.array([-b, 0, 0]))
     field = D.motion_blur_field(depth, K, T_start, T_end, S).numpy()
     d = np.where(depth > 0, depth, med)
-    for s, u in enumerate(D.subframe_instants(S)):
+    for s, u in enumerate(exposure_instants(S)):
         tx = -b * (1 - 2 * u)  # T_c_mid_c_s translation
         np.testing.assert_allclose(field[s, ..., 0], xs + K[0, 0] * tx / d, atol=1e-3)
         np.testing.assert_allclose(field[s, ..., 1], ys, atol=1e-4)
     # an explicit fallback is used where given; with no depth at all it is required
     f2 = D.motion_blur_field(depth, K, T_start, T_end, S, fallback_depth_m=0.5).numpy()
-    np.testing.assert_allclose(f2[0, 4, 5, 0], 5 + K[0, 0] * (-b * (1 - 2 * D.subframe_instants(S)[0])) / 0.5,
+    np.testing.assert_allclose(f2[0, 4, 5, 0], 5 + K[0, 0] * (-b * (1 - 2 * exposure_instants(S)[0])) / 0.5,
                                atol=1e-3)
     with pytest.raises(ConfigError, match="fallback_depth_m"):
         D.motion_blur_field(np.zeros((H, W), np.float32), K, T_start, T_end, S)

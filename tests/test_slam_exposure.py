@@ -9,19 +9,20 @@ import pytest
 from blurbench.color import linear_to_srgb8, srgb8_to_linear
 from blurbench.datasets import open_sequence
 from blurbench.geometry import invert_T, se3_log
+from blurbench.motion import exposure_relative_poses, twist_between
 from blurbench.slam import exposure as EX
 from blurbench.slam.tracking import TrackingConfig, prepare_frame, track
 
 
 def test_exposure_relative_poses_are_symmetric_and_scale_with_the_fraction():
     xi = np.array([0.02, -0.01, 0.005, 0.01, 0.02, -0.03])
-    Ts, Te = EX.exposure_relative_poses(xi, 1.0)
+    Ts, Te = exposure_relative_poses(xi, 1.0)
     # start and end lie half a frame interval before and after, on the same screw motion
     assert np.allclose(se3_log(invert_T(Ts)), -0.5 * xi, atol=1e-12)
     assert np.allclose(se3_log(invert_T(Te)), 0.5 * xi, atol=1e-12)
-    Ts2, _ = EX.exposure_relative_poses(xi, 0.5)
+    Ts2, _ = exposure_relative_poses(xi, 0.5)
     assert np.allclose(se3_log(invert_T(Ts2)), -0.25 * xi, atol=1e-12)
-    assert np.allclose(EX.twist_between(np.eye(4), invert_T(Te)), 0.5 * xi, atol=1e-12)
+    assert np.allclose(twist_between(np.eye(4), invert_T(Te)), 0.5 * xi, atol=1e-12)
 
 
 def test_reblur_candidates_match_the_blur_operator_of_each_exposure():
@@ -36,7 +37,7 @@ def test_reblur_candidates_match_the_blur_operator_of_each_exposure():
     fr = (0.25, 0.5, 1.0)
     got = EX.reblur_candidates(img, depth, K, xi, fr)
     for f, g in zip(fr, got):
-        Ts, Te = EX.exposure_relative_poses(xi, f)
+        Ts, Te = exposure_relative_poses(xi, f)
         ref = EX.reblur_reference(img, depth, K, Ts, Te, max_samples=41)
         assert g.shape == (120, 160, 3) and g.dtype == np.float32
         assert np.abs(g - ref).mean() < 3e-3  # the sub-path of the longest exposure vs its own sampling
@@ -62,7 +63,7 @@ def test_blur_aware_tracking_finds_the_exposure_of_a_rendered_blurry_frame():
     T_ref_cur_true = invert_T(seq[i_ref].T_wc) @ T_cur
     plain = track(ref, cur, T_ref_cur_true, cfg)
     T, res, f = EX.track_blur_aware(ref, ref_rgb, ref_depth, cur, K, plain.T_ref_cur, plain,
-                                    EX.twist_between(T_prev, T_cur), (0.25, 0.5, 0.75, 1.0), cfg)
+                                    twist_between(T_prev, T_cur), (0.25, 0.5, 0.75, 1.0), cfg)
     assert f >= 0.75  # the whole interval
     assert res.residual_scale["photometric"] < plain.residual_scale["photometric"]
     err = lambda A: np.linalg.norm((invert_T(T_ref_cur_true) @ A)[:3, 3])  # noqa: E731
@@ -71,5 +72,5 @@ def test_blur_aware_tracking_finds_the_exposure_of_a_rendered_blurry_frame():
     sharp = prepare_frame(seq[i_cur].rgb(), seq[i_cur].depth_m(), K, cfg.levels)
     p2 = track(ref, sharp, T_ref_cur_true, cfg)
     _, _, f2 = EX.track_blur_aware(ref, ref_rgb, ref_depth, sharp, K, p2.T_ref_cur, p2,
-                                   EX.twist_between(T_prev, T_cur), (0.25, 0.5, 0.75, 1.0), cfg)
+                                   twist_between(T_prev, T_cur), (0.25, 0.5, 0.75, 1.0), cfg)
     assert f2 <= 0.25

@@ -1,5 +1,6 @@
 """blurbench.slam.frontend: the detector file, threshold policies, routing into sharp / deblurred / failed on real
-photographs and the real GoPro pair, the failure rule, constant-velocity extrapolation and exposure poses."""
+photographs and the real GoPro pair, the failure rule, the blur field from exposure poses (the motion model itself:
+tests/test_motion.py)."""
 
 from __future__ import annotations
 
@@ -12,12 +13,12 @@ import pytest
 
 from blurbench.color import linear_to_srgb8, srgb8_to_linear
 from blurbench.errors import ConfigError, DataFormatError, DataMissingError
-from blurbench.geometry import invert_T, make_T, rotation_exp, se3_exp
+from blurbench.geometry import make_T, rotation_exp
 from blurbench.metrics import MetricUnavailable
 from blurbench.slam import deblur as D
 from blurbench.slam import frontend as FE
-from blurbench.slam.frontend import (Detector, FrontendConfig, RelativeThreshold, Router, constant_velocity_pose,
-                                     deblur_failed, exposure_poses, laplacian_ratio)
+from blurbench.motion import exposure_poses
+from blurbench.slam.frontend import Detector, FrontendConfig, RelativeThreshold, Router, deblur_failed, laplacian_ratio
 
 ROOT = FE._REPO_DETECTOR.parents[2]
 
@@ -219,7 +220,7 @@ def test_router_builds_the_field_from_exposure_poses():
     depth = np.full((240, 320), 1.5, np.float32)
     T_prev = np.eye(4)
     T_mid = make_T(rotation_exp(np.array([0.02, 0.08, 0.0])), np.array([0.01, 0.0, 0.0]))
-    ex = exposure_poses(T_mid, T_prev, 0.6)
+    ex = exposure_poses(T_mid, T_prev, 0.6, 1.0)  # 0.6 of the interval to the previous pose
     field = D.motion_blur_field(depth, K, ex.T_c_start_c_mid, ex.T_c_end_c_mid, None)
     blurry = linear_to_srgb8(D.blur_with_field(srgb8_to_linear(sharp), field).numpy())
     d = Router(FrontendConfig(threshold_policy="fixed")).route(blurry, depth_m=depth, K=K, exposure=ex)
@@ -305,47 +306,6 @@ def test_relative_policy_in_the_router_catches_blur_the_fixed_threshold_misses()
     assert d.blurry and d.frame_class == "deblurred"
     assert d.threshold == pytest.approx(0.8 * np.percentile(
         [fixed.detector.score(np.ascontiguousarray(np.roll(sharp, 3 * dx, axis=1))) for dx in range(6)], 90))
-
-
-# -- motion models --------------------------------------------------------------------------------------------------
-
-
-def _constant_twist_trajectory(n=6):
-    T0 = make_T(rotation_exp(np.array([0.3, -0.2, 1.0])), np.array([1.0, 2.0, 0.5]))
-    xi = np.array([0.05, -0.01, 0.02, 0.04, 0.10, -0.03])  # per frame (rho, omega): body-frame twist
-    return [T0 @ se3_exp(k * xi) for k in range(n)], xi
-
-
-def test_constant_velocity_extrapolation_is_exact_on_a_constant_twist_trajectory():
-    traj, xi = _constant_twist_trajectory()
-    for k in range(2, len(traj)):
-        np.testing.assert_allclose(constant_velocity_pose(traj[k - 2], traj[k - 1]), traj[k], atol=1e-10)
-    np.testing.assert_allclose(constant_velocity_pose(traj[0], traj[1], steps=3.0), traj[4], atol=1e-10)
-    # invariant to the world frame: change of origin on the left gives the same prediction, moved
-    G = make_T(rotation_exp(np.array([0.0, 1.0, 0.4])), np.array([5.0, -3.0, 2.0]))
-    np.testing.assert_allclose(constant_velocity_pose(G @ traj[0], G @ traj[1]), G @ traj[2], atol=1e-10)
-    # the product as typeset in Algorithm 1, T1·T1·T0⁻¹, is not the same motion model
-    T1, T0 = traj[1], traj[0]
-    assert np.abs(T1 @ T1 @ invert_T(T0) - traj[2]).max() > 0.1
-
-
-def test_exposure_poses_lie_on_the_constant_twist_trajectory():
-    traj, xi = _constant_twist_trajectory()
-    f = 0.4
-    ex = exposure_poses(traj[3], traj[2], f)
-    np.testing.assert_allclose(ex.T_wc_start, traj[0] @ se3_exp((3 - f / 2) * xi), atol=1e-10)
-    np.testing.assert_allclose(ex.T_wc_end, traj[0] @ se3_exp((3 + f / 2) * xi), atol=1e-10)
-    np.testing.assert_allclose(ex.T_c_start_c_mid, invert_T(ex.T_wc_start) @ traj[3], atol=1e-10)
-    np.testing.assert_allclose(ex.T_c_end_c_mid, invert_T(ex.T_wc_end) @ traj[3], atol=1e-10)
-    ex2 = exposure_poses(traj[3], traj[1], f, frame_interval=2.0)  # a tracked frame two intervals back
-    np.testing.assert_allclose(ex2.T_wc_start, ex.T_wc_start, atol=1e-10)
-    ex3 = exposure_poses(traj[3], traj[2], f, T_wc_next=traj[4])  # central difference: same on constant twist
-    np.testing.assert_allclose(ex3.T_wc_end, ex.T_wc_end, atol=1e-10)
-    sub = ex.subframe_poses(5)
-    assert sub.shape == (5, 4, 4)
-    np.testing.assert_allclose(sub[0], ex.T_wc_start, atol=1e-12)
-    np.testing.assert_allclose(sub[-1], ex.T_wc_end, atol=1e-12)
-    np.testing.assert_allclose(exposure_poses(traj[3], traj[2], 0.0).T_c_start_c_mid, np.eye(4), atol=1e-12)
 
 
 def test_lazy_field_first_frame_and_checkpoint_state():

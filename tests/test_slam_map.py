@@ -135,8 +135,17 @@ def _demo_keyframe(seq, i, kf_id, W, H):
                     depth_m=torch.as_tensor(fr.depth_m()), frame_class="sharp", model=SharpFrameModel())
 
 
-def test_mapping_fits_the_demo_keyframes():
-    """A few dozen iterations on two exact demo keyframes reduce the colour error and keep poses near the truth."""
+# Keyframe pose refinement through the map (MappingConfig.optimize_poses), 40 iterations on two exact demo keyframes
+# at 80x60, starting at the true pose: refined, keyframe 1 moved 8.4-8.6 mm (0.15-0.17 deg), measured over torch
+# threads 1 / 2 and mapper seeds 0-2 (spread +-2 %). Kept within 1.5x the largest measured move: 13 mm, two thirds of
+# the footprint of one pixel (19 mm at the scene's median depth of 1.25 m, fx = 65.6 px), so refinement that really
+# wanders off fails. At least 1 mm, two Adam steps of lr_pose = 5e-4 (of the 20 it takes on keyframe 1, the other
+# iterations draw keyframe 0, the fixed gauge), so refinement that silently does nothing fails too.
+POSE_REFINE_MAX_MOVE_M = 0.013
+POSE_REFINE_MIN_MOVE_M = 1e-3
+
+
+def _fit_demo_keyframes(optimize_poses: bool):
     from blurbench.datasets import open_sequence
 
     seq = open_sequence("demo:80x60", num_frames=8)
@@ -145,12 +154,23 @@ def test_mapping_fits_the_demo_keyframes():
     m = GaussianMap()
     for kf in kfs:
         m.add_from_rgbd(kf.target_rgb, kf.depth_m, K, torch.as_tensor(kf.T_wc), kf.kf_id, None, GrowthConfig(stride=2))
-    T_true = kfs[1].T_wc.copy()
     mapper = Mapper(MappingConfig(iterations=40, densify_every=20), K, 80, 60)
-    stats = mapper.optimize(m, kfs)
+    stats = mapper.optimize(m, kfs, optimize_poses=optimize_poses)
+    return seq, kfs, stats
+
+
+def test_mapping_fits_the_demo_keyframes():
+    """A few dozen iterations on two exact demo keyframes reduce the colour error; keyframe poses stay exactly put
+    without pose refinement, and with it move, but stay near the truth (the off-check can fail: the on-run moves)."""
+    seq, kfs, stats = _fit_demo_keyframes(optimize_poses=False)
     assert stats["iterations"] == 40 and stats["l1_last"] < 0.7 * stats["l1_first"]
-    assert np.linalg.norm(kfs[1].T_wc[:3, 3] - T_true[:3, 3]) < 0.01  # pose refinement does not wander off
-    assert np.allclose(kfs[0].T_wc, seq[0].T_wc)  # the gauge keyframe is fixed
+    assert np.array_equal(kfs[1].T_wc, seq[6].T_wc)  # refinement off: the pose is not touched at all
+    assert np.array_equal(kfs[0].T_wc, seq[0].T_wc)  # the gauge keyframe is fixed
+    seq, kfs, stats = _fit_demo_keyframes(optimize_poses=True)
+    assert stats["l1_last"] < 0.7 * stats["l1_first"]
+    moved = float(np.linalg.norm(kfs[1].T_wc[:3, 3] - seq[6].T_wc[:3, 3]))
+    assert POSE_REFINE_MIN_MOVE_M < moved < POSE_REFINE_MAX_MOVE_M, moved  # measured 8.4-8.6 mm
+    assert np.array_equal(kfs[0].T_wc, seq[0].T_wc)  # the gauge keyframe is fixed with refinement on too
 
 
 def test_subframe_model_equals_sharp_render_without_motion_and_averages_with_it():

@@ -259,10 +259,13 @@ def test_composite_rejects_opacities_above_one():
 # ------------------------------------------------------------------------------------------------------------
 
 def test_extension_name_carries_the_source_digest():
-    d = native.source_digest(native.RASTER_SOURCES, native.RASTER_CFLAGS)
-    assert len(d) == 12 and d in native._raster_name()
-    assert native.source_digest(native.RASTER_SOURCES, ("-O2",)) != d
-    assert native.source_digest(("splat.cpp",), native.RASTER_CFLAGS) != d
+    k = native.KERNELS["raster"]
+    d = native.source_digest(k.digest_sources, k.cflags)
+    assert len(d) == 12 and d in native.module_name(k)
+    assert native.source_digest(k.digest_sources, ("-O2",)) != d
+    assert native.source_digest(("splat.cpp",), k.cflags) != d
+    # an edited #included file changes the name too (it is part of the digest, not only the compiled .cpp)
+    assert native.source_digest(("raster.cpp",), k.cflags) != d
     assert d in str(native.load_raster().__file__)
 
 

@@ -11,12 +11,28 @@ import pytest
 from blurbench.config import build_config
 from blurbench.datasets import open_sequence
 from blurbench.errors import ConfigError, DataMissingError
-from blurbench.geometry import extrapolate_pose
+from blurbench.motion import predict_pose
 from blurbench.slam import DemoInput, SlamConfig, SlamSystem, open_slam_input, run_slam
 from blurbench.slam.gaussians import read_gaussian_ply
 
 FAST = {"width": 160, "height": 120, "final_iterations": 30, "global_iterations": 10, "threads": 2,
         "mapping.iterations": 15}
+
+# ATE bounds of the 14-frame mixed-blur demo run (demo_run). Measured: trajectory 0.781 mm, keyframes 0.409 mm RMSE,
+# bit-for-bit the same for seeds 0-3 at 2 threads and seed 0 at 1 thread (tracking is deterministic; the seed moves only
+# the map: PSNR 24.49-24.50 dB). With no spread to scale from, the bounds are ~3x the measured values, rounded up:
+# 2.5 mm and 1.5 mm, a quarter and a sixth of one pixel's footprint (9.5 mm at the scene's median depth of 1.25 m,
+# fx = 131 px at 160x120), so a tracking regression of a fraction of a pixel fails where the old 2 cm (two pixels)
+# did not.
+DEMO_ATE_BOUND_M = 2.5e-3
+DEMO_KEYFRAME_ATE_BOUND_M = 1.5e-3
+# A failed frame on 6 exact demo frames at 160x120 (test_failed_frames_extrapolated_or_tracked). Tracked: its
+# position is 5.9 um from the truth (the same at 1 and 2 threads); bound ~3x that, 20 um (1/480 of the 9.5 mm pixel
+# footprint), where the old 1 cm was a whole pixel. Predicted: it equals the constant-velocity extrapolation to
+# 5e-16 (the same function on the same stored poses), so 1e-9 is float64 rounding with room; the tracked pose is
+# 5.1 mm (max entry) away from it, so the check tells the two apart, which the old atol 2e-3 barely did.
+FAILED_TRACKED_POS_BOUND_M = 2e-5
+EXTRAPOLATION_ATOL = 1e-9
 
 
 def _cfg(**kw) -> SlamConfig:
@@ -58,8 +74,9 @@ def test_end_to_end_outputs_and_accuracy(demo_run):
     ply = read_gaussian_ply(out / "map.ply")
     assert len(ply["means"]) == res.gaussians > 1000 and np.isfinite(ply["means"]).all()
     m = json.loads((out / "metrics.json").read_text())
-    assert m["ate_rmse_m"] < 0.02  # 14 frames of fast fr1_desk motion, partly blurred, at 160x120
-    assert m["keyframes"]["ate_rmse_m"] < 0.02
+    # 14 frames of fast fr1_desk motion, partly blurred, at 160x120; measured 0.781 mm / 0.409 mm (see the bounds)
+    assert m["ate_rmse_m"] < DEMO_ATE_BOUND_M, m["ate_rmse_m"]
+    assert m["keyframes"]["ate_rmse_m"] < DEMO_KEYFRAME_ATE_BOUND_M, m["keyframes"]["ate_rmse_m"]
     assert m["psnr_db"] > 18 and m["renders"]["count"] == res.keyframes
     rt = json.loads((out / "runtime.json").read_text())
     assert rt["frames"] == len(seq) and rt["peak_rss_mb"] > 0 and {"mapping", "track", "route"} <= set(rt["stage_s"])
@@ -112,13 +129,14 @@ def test_failed_frames_extrapolated_or_tracked(tmp_path, monkeypatch, failed_pos
     assert rec.frame_class == "failed"
     # paper: its pose is the constant-velocity extrapolation of the two before it (estimated poses, as they were
     # then; no loop or global correction changed keyframe poses between: final_iterations=0, no loop in 6 frames)
-    extrapolated = np.allclose(T[4], extrapolate_pose(T[2], T[3], 2.0), atol=2e-3)
+    extrapolated = np.allclose(T[4], predict_pose(T[2], T[3], ts[2], ts[3], ts[4]), rtol=0, atol=EXTRAPOLATION_ATOL)
     if failed_pose == "predicted":
         assert not rec.tracked and extrapolated
-    else:  # tracked on the observation: the tracker's pose, close to the ground truth
-        assert rec.tracked and rec.track_ok
+    else:  # tracked on the observation: the tracker's pose, close to the ground truth (and not the extrapolation)
+        assert rec.tracked and rec.track_ok and not extrapolated
         gt = seq[4].T_wc
-        assert np.linalg.norm(T[4][:3, 3] - gt[:3, 3]) < 0.01
+        err = float(np.linalg.norm(T[4][:3, 3] - gt[:3, 3]))
+        assert err < FAILED_TRACKED_POS_BOUND_M, err  # measured 5.9 um
 
 
 def test_interrupt_writes_checkpoint_and_resume_finishes(tmp_path, monkeypatch):

@@ -423,6 +423,14 @@ def test_track_time_at_320x240(kitchen_frames):
 # chained odometry and the OpenCV baseline
 
 
+# ATE bounds of odometry on ten exact demo renders (demo_sequence_10, 320x240). Measured: OpenCV RGB-D odometry
+# 16.1 um, chain_odometry 6.7 um RMSE, bit-for-bit the same at 1 and 2 threads (no run-to-run spread). Bounds ~3x the
+# measured values, rounded up: 50 um and 20 um, 1/95 and 1/240 of one pixel's footprint (4.8 mm at the scene's median
+# depth of about 1.25 m, fx = 262.5 px), where the old 2 mm / 1 mm were half and a fifth of a pixel.
+OPENCV_DEMO_ATE_BOUND_M = 5e-5
+CHAIN_DEMO_ATE_BOUND_M = 2e-5
+
+
 @pytest.fixture(scope="module")
 def demo_sequence_10():
     """Ten demo frames rendered once and held in memory (a plain Sequence with exact depth and poses)."""
@@ -440,7 +448,7 @@ def test_opencv_baseline_on_demo(demo_sequence_10):
     ts, T = opencv_rgbd_odometry(demo_sequence_10, stats=stats)
     assert T.shape == (10, 4, 4) and np.allclose(T[0], demo_sequence_10[0].T_wc)
     ev = evaluate_trajectory(demo_sequence_10.trajectory(), Trajectory(ts, T), "se3")
-    assert ev.ate["rmse"] < 2e-3
+    assert ev.ate["rmse"] < OPENCV_DEMO_ATE_BOUND_M, ev.ate["rmse"]  # measured 16.1 um
     assert stats["failures"] == 0 and stats["frames"] == 10
 
 
@@ -449,7 +457,7 @@ def test_chain_odometry_on_demo(demo_sequence_10):
     ts, T = chain_odometry(demo_sequence_10, stats=stats)
     assert np.allclose(ts, demo_sequence_10.timestamps_s) and T.shape == (10, 4, 4)
     ev = evaluate_trajectory(demo_sequence_10.trajectory(), Trajectory(ts, T), "se3")
-    assert ev.ate["rmse"] < 1e-3
+    assert ev.ate["rmse"] < CHAIN_DEMO_ATE_BOUND_M, ev.ate["rmse"]  # measured 6.7 um
     assert stats["failures"] == 0
     # every chained pose stays exactly rigid
     R = T[:, :3, :3]

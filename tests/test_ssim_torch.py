@@ -18,3 +18,18 @@ def test_ssim_torch_equals_the_evaluation_definition_and_backpropagates():
     (1 - v).backward()
     assert torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
     assert ssim_torch(torch.tensor(a), torch.tensor(a)).item() == 1.0
+
+
+def test_ssim_lives_on_the_floor_and_the_evaluation_re_exports_it():
+    import subprocess
+    import sys
+
+    import blurbench.evaluation.images as ev
+    import blurbench.ssim as S
+
+    assert (ev.ssim, ev.ssim_map, ev.ssim_torch, ev.SSIM_MIN_SIZE) == (S.ssim, S.ssim_map, S.ssim_torch,
+                                                                      S.SSIM_MIN_SIZE)
+    # the rasteriser's benchmark and the mapping loss import SSIM without the evaluation harness
+    code = ("import sys, blurbench.ssim, blurbench.raster.bench; "
+            "assert not [m for m in sys.modules if m.startswith('blurbench.evaluation')], sorted(sys.modules)")
+    subprocess.run([sys.executable, "-c", code], check=True)

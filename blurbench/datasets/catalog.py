@@ -4,9 +4,15 @@ The data root is, in order: the ``--data-root`` option (``data_root=`` argument)
 variable ``BLURBENCH_DATA``, then the user cache directory (``$XDG_CACHE_HOME/blurbench`` or
 ``~/.cache/blurbench``). A named sequence lives in ``<data root>/<dataset>/<folder>``.
 
-Checksums: the TUM, 7-Scenes and Replica hosts publish none, so ``sha256`` is ``None`` for them and
-``datasets verify`` checks structure and frame counts instead; after a download the archive's SHA-256
-is recorded in ``<data root>/<dataset>/<folder>.sha256`` so later verifications can compare against it.
+Checksums: ``sha256`` holds an archive digest only where the dataset's publisher states one, and none was found
+for any entry: the TUM RGB-D download page lists each sequence's ``.tgz`` (and ``.bag``) without a checksum,
+Microsoft's download centre serves the 7-Scenes scene zips without one, NICE-SLAM's ``Replica.zip``
+(cvg-data.inf.ethz.ch) comes without one, and ScanNet and Deblur-NeRF are fetched by hand. So ``sha256`` is
+``None`` for every entry (digests measured by third parties are not publisher values and are not used), and a
+download is verified by layout and file counts instead: ``datasets verify`` runs the family module's layout check
+(the files its reader reads, every listed or paired file present and non-empty, the frame count when
+``rgb_frames`` is known). After a download the archive's SHA-256 is recorded in
+``<data root>/<dataset>/<folder>.sha256`` so later verifications can compare against it.
 """
 
 from __future__ import annotations
@@ -25,7 +31,8 @@ class NamedSequence:
 
     ``folder``: the directory the archive extracts to (relative to ``<data root>/<dataset>``);
     ``fmt``: the reader to open it with; ``url``: the official archive (``None``: manual download, see
-    ``manual``); ``rgb_frames`` / ``associated_frames``: expected counts used by ``verify`` (``None`` when unknown).
+    ``manual``); ``sha256``: the archive digest its publisher states (``None``: none published, see the module
+    docstring); ``rgb_frames`` / ``associated_frames``: expected counts used by ``verify`` (``None`` when unknown).
     """
 
     name: str

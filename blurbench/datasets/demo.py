@@ -68,9 +68,13 @@ def demo_trajectory() -> Trajectory:
         return read_tum_trajectory(Path(p))
 
 
+DEMO_FOCAL_PX = 525.0  # pixels at DEMO_FOCAL_WIDTH_PX wide: the Kinect / TUM "ROS default" focal length
+DEMO_FOCAL_WIDTH_PX = 640.0
+
+
 def demo_intrinsics(width: int, height: int) -> Intrinsics:
     """A Kinect-like pinhole (fx = fy = 525 px at 640 wide), principal point at the image centre, no distortion."""
-    f = 525.0 * width / 640.0
+    f = DEMO_FOCAL_PX * width / DEMO_FOCAL_WIDTH_PX
     return Intrinsics(width, height, f, f, (width - 1) / 2.0, (height - 1) / 2.0, ())
 
 

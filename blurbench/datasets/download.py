@@ -9,13 +9,15 @@ Everything here uses the standard library (``urllib``, ``tarfile``, ``zipfile``,
   kept so the next call resumes it; after a checksum mismatch it is deleted.
 - :func:`extract_archive` unpacks ``.tgz`` / ``.tar.gz`` / ``.tar`` (also ``.tar.bz2`` / ``.tar.xz``)
   and ``.zip`` into a hidden temporary folder beside the destination, refusing absolute member names,
-  ``..`` components, links that resolve outside the extraction folder and device/FIFO members, and
+  ``..`` components and links that leave the extraction folder (tar: :mod:`tarfile`'s ``data`` extraction
+  filter, which also refuses device/FIFO members; zip: :mod:`zipfile`, symbolic links refused), and
   moves the sequence folder into place with :func:`os.replace`, so a half-extracted folder never
   appears under the final name.
 - :func:`download_sequence` ties both together for a catalog entry and records the archive's SHA-256 in
   ``<data root>/<dataset>/<top folder>.sha256``.
 - :func:`verify_sequence` checks the on-disk structure (file lists, frame counts, expected files)
-  without decoding any image.
+  without decoding any image, with the layout check of the dataset family's module (the same file patterns
+  its reader reads).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import hashlib
 import http.client
 import logging
 import os
+import platform
 import re
 import shutil
 import stat
@@ -45,8 +48,10 @@ from tqdm import tqdm
 from .. import __version__
 from ..errors import BlurbenchError, DataFormatError, DataMissingError, DownloadError
 from ..io import write_text_atomic
-from ..trajectory import read_file_list, read_tum_trajectory
+from . import readers as _families  # noqa: F401  (registers every family's reader and layout check)
 from .catalog import NamedSequence, fetch_command, resolve_data_root, sequence_dir
+from .common import Check, count_entries
+from .registry import READERS
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +67,8 @@ RETRY_BACKOFF_MAX_S = 30.0
 # Top-level archive entries that are never part of a sequence (macOS resource forks, Finder files).
 _IGNORED_TOP = frozenset({"__MACOSX", ".DS_Store"})
 _COPY_BUFFER = 1 << 20
+# Restarts from zero (server replies inconsistent in size or range) before a download gives up.
+MAX_INCONSISTENT_RESTARTS = 2
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -219,7 +226,7 @@ def download_file(url: str, dest: Path, expected_sha256: str | None = None, prog
             if _fetch_once(url, part, state, progress, chunk_size, timeout_s, dest.name):
                 break
             restarts += 1
-            if restarts > 2:
+            if restarts > MAX_INCONSISTENT_RESTARTS:
                 raise DownloadError(f"{url}: the server's replies are inconsistent (size or range changed "
                                     "between requests); giving up")
         except (OSError, http.client.HTTPException) as e:
@@ -283,148 +290,72 @@ def _member_parts(archive: Path, name: str) -> tuple[str, ...]:
     return parts
 
 
-def _inside(root_real: str, path: str) -> bool:
-    real = os.path.realpath(path)
-    return real == root_real or real.startswith(root_real + os.sep)
+def _require_tar_filters() -> None:
+    if not hasattr(tarfile, "data_filter"):
+        raise BlurbenchError(f"extracting tar archives safely needs tarfile's extraction filters (Python >= 3.11.4); "
+                             f"this is Python {platform.python_version()}: upgrade Python")
 
 
-class _SafeWriter:
-    """Creates archive members under ``root`` after checking, against the files already written, that
-    nothing is written through or points through a link to outside ``root``."""
-
-    def __init__(self, archive: Path, root: Path):
-        self.archive = archive
-        self.root = root
-        self.root_real = os.path.realpath(root)
-        self.links: list[tuple[Path, str]] = []
-
-    def _target(self, name: str) -> Path | None:
-        parts = _member_parts(self.archive, name)
-        if not parts:
-            return None
-        target = self.root.joinpath(*parts)
-        if not _inside(self.root_real, str(target.parent)):
-            raise DataFormatError(self.archive, f"member {name!r} would be written through a link that leaves "
-                                  "the extraction folder; refusing to extract", expected="no links out of the archive")
-        return target
-
-    def _clear(self, target: Path) -> None:
-        if target.is_symlink() or (target.exists() and not target.is_dir()):
-            target.unlink()
-
-    def directory(self, name: str) -> None:
-        target = self._target(name)
+def _check_members(archive: Path, members: list[tuple[str, str | None, bool]]) -> None:
+    """Before anything is written: every member name, and every link target (``(name, link target or None,
+    is_symlink)``), is relative and free of ``..``. Symbolic-link targets are resolved against the link's
+    folder, so without ``..`` and absolute targets no chain of links can leave the archive folder, whatever
+    ``os.path.realpath`` (on which the extraction filter relies) makes of them: the filter of some Python releases
+    could be bypassed through such chains (CVE-2025-4517). Links inside their own folder stay allowed."""
+    for name, target, symlink in members:
+        _member_parts(archive, name)
         if target is None:
-            return
-        if target.is_symlink():
-            target.unlink()
-        target.mkdir(parents=True, exist_ok=True)
-
-    def file(self, name: str, src: BinaryIO, mode: int | None, mtime: float | None) -> None:
-        target = self._target(name)
-        if target is None:
-            return
-        target.parent.mkdir(parents=True, exist_ok=True)
-        self._clear(target)
-        with open(target, "xb") as out:
-            shutil.copyfileobj(src, out, _COPY_BUFFER)
-        if mode is not None:
-            os.chmod(target, 0o755 if mode & 0o111 else 0o644)
-        if mtime is not None:
-            try:
-                os.utime(target, (mtime, mtime))
-            except (OverflowError, OSError, ValueError):
-                pass
-
-    def symlink(self, name: str, link_target: str) -> None:
-        target = self._target(name)
-        if target is None:
-            raise DataFormatError(self.archive, f"symlink member {name!r} replaces the archive root")
-        if os.path.isabs(link_target) or re.match(r"^[A-Za-z]:", link_target):
-            raise DataFormatError(self.archive, f"link {name!r} -> {link_target!r} points to an absolute path; "
-                                  "refusing to extract", expected="links inside the archive")
-        if not _inside(self.root_real, os.path.join(target.parent, link_target)):
-            raise DataFormatError(self.archive, f"link {name!r} -> {link_target!r} points outside the archive; "
-                                  "refusing to extract", expected="links inside the archive")
-        target.parent.mkdir(parents=True, exist_ok=True)
-        self._clear(target)
-        os.symlink(link_target, target)
-        self.links.append((target, name))
-
-    def hardlink(self, name: str, link_target: str) -> None:
-        target = self._target(name)
-        src_parts = _member_parts(self.archive, link_target)
-        src = self.root.joinpath(*src_parts) if src_parts else None
-        if target is None or src is None or not _inside(self.root_real, str(src)) or not src.is_file():
-            raise DataFormatError(self.archive, f"hard link {name!r} -> {link_target!r} does not point to a file "
-                                  "extracted earlier from the archive; refusing to extract",
-                                  expected="links inside the archive")
-        target.parent.mkdir(parents=True, exist_ok=True)
-        self._clear(target)
-        shutil.copyfile(src, target)
-
-    def finish(self) -> None:
-        # A link checked when it was created can be redirected by a later link; check the final state.
-        for path, name in self.links:
-            if not _inside(self.root_real, str(path)):
-                raise DataFormatError(self.archive, f"link {name!r} resolves outside the archive after "
-                                      "extraction; refusing it", expected="links inside the archive")
+            continue
+        t = target.replace("\\", "/")
+        if t.startswith("/") or re.match(r"^[A-Za-z]:", t) or ".." in t.split("/"):
+            kind = "symbolic link" if symlink else "hard link"
+            raise DataFormatError(archive, f"{kind} {name!r} -> {target!r} points outside its folder (absolute or "
+                                  "'..' target); refusing to extract", expected="links inside the archive")
 
 
 def _extract_tar(archive: Path, root: Path) -> None:
-    w = _SafeWriter(archive, root)
+    """Extract with tarfile's ``data`` filter (refuses links that resolve outside ``root``, device files and FIFOs,
+    and clears special mode bits) after :func:`_check_members` (the filter alone would strip a leading ``/``
+    rather than refuse it)."""
+    _require_tar_filters()
     try:
         tf = tarfile.open(archive, "r:*")
     except (tarfile.TarError, OSError) as e:
         raise DataFormatError(archive, f"cannot open tar archive: {e}", expected="a valid .tar/.tgz file") from e
     with tf:
         try:
-            for m in tf:
-                if m.isdir():
-                    w.directory(m.name)
-                elif m.issym():
-                    w.symlink(m.name, m.linkname)
-                elif m.islnk():
-                    w.hardlink(m.name, m.linkname)
-                elif m.isreg():
-                    src = tf.extractfile(m)
-                    assert src is not None
-                    with src:
-                        w.file(m.name, src, m.mode, m.mtime)
-                else:
-                    raise DataFormatError(archive, f"member {m.name!r} is a device or FIFO; refusing to extract",
-                                          expected="regular files, folders and links")
+            members = tf.getmembers()
+            _check_members(archive, [(m.name, m.linkname if (m.issym() or m.islnk()) else None, m.issym())
+                                     for m in members])
+            tf.extractall(root, members=members, filter="data")
+        except tarfile.FilterError as e:
+            raise DataFormatError(archive, f"{e}; refusing to extract",
+                                  expected="regular files, folders and links inside the archive") from None
         except (tarfile.TarError, EOFError, zlib.error) as e:
             raise DataFormatError(archive, f"corrupt or truncated tar archive: {e}",
                                   expected="a complete .tar/.tgz file") from e
-    w.finish()
 
 
 def _extract_zip(archive: Path, root: Path) -> None:
-    w = _SafeWriter(archive, root)
+    """Extract with :mod:`zipfile` after :func:`_check_members`; symbolic-link members are refused (zipfile
+    would write them as small text files)."""
     try:
         zf = zipfile.ZipFile(archive)
     except (zipfile.BadZipFile, OSError) as e:
         raise DataFormatError(archive, f"cannot open zip archive: {e}", expected="a valid .zip file") from e
     with zf:
         try:
-            for info in zf.infolist():
-                mode = info.external_attr >> 16
-                if info.is_dir():
-                    w.directory(info.filename)
-                elif stat.S_ISLNK(mode):
-                    w.symlink(info.filename, zf.read(info).decode("utf-8", errors="surrogateescape"))
-                else:
-                    try:
-                        mtime: float | None = time.mktime(info.date_time + (0, 0, -1))
-                    except (OverflowError, ValueError):
-                        mtime = None
-                    with zf.open(info) as src:
-                        w.file(info.filename, src, mode or None, mtime)
+            infos = zf.infolist()
+            _check_members(archive, [(i.filename, None, False) for i in infos])
+            for i in infos:
+                if stat.S_ISLNK(i.external_attr >> 16):
+                    raise DataFormatError(archive, f"member {i.filename!r} is a symbolic link; refusing to extract",
+                                          expected="regular files and folders (links in zip archives are not "
+                                                   "supported)")
+            zf.extractall(root, members=infos)
         except (zipfile.BadZipFile, EOFError, zlib.error) as e:
             raise DataFormatError(archive, f"corrupt or truncated zip archive: {e}",
                                   expected="a complete .zip file") from e
-    w.finish()
 
 
 def _top_entries(folder: Path) -> list[Path]:
@@ -447,9 +378,11 @@ def extract_archive(archive: Path, dest_parent: Path, expected_folder: str, over
     4. no single top-level folder (files, or several entries, at the archive root): the archive's
        content is taken as the sequence folder itself.
 
-    Every member is checked before it is written: absolute paths, ``..`` components, links (symbolic or
-    hard) that resolve outside the extraction folder, writes through such links, and device/FIFO
-    members raise :class:`DataFormatError`, and nothing is left behind.
+    Every member name and link target is checked before anything is written (absolute paths and ``..``
+    components are refused); tar archives are then extracted with :mod:`tarfile`'s ``data`` filter (which
+    also refuses links resolving outside the extraction folder and device/FIFO members; Python >= 3.11.4),
+    zip archives with :mod:`zipfile` (symbolic-link members refused). A refused archive raises
+    :class:`DataFormatError` and nothing is left behind.
 
     An existing ``dest_parent / expected_folder`` is left untouched (a warning is logged and the archive is
     not even opened) unless ``overwrite`` is true; then only that folder is replaced (old copy moved
@@ -643,9 +576,6 @@ def download_sequence(entry: NamedSequence, data_root: str | Path | None = None,
 # verify_sequence
 # ----------------------------------------------------------------------------------------------------
 
-Check = tuple[str, bool, str]
-
-
 @dataclass
 class VerifyReport:
     """Result of :func:`verify_sequence`: ``checks`` holds ``(name, passed, detail)``; ``ok`` is true when
@@ -666,155 +596,27 @@ class VerifyReport:
         return "\n".join(lines)
 
 
-def _missing_or_empty(root: Path, names: list[str]) -> list[str]:
-    bad = []
-    for n in names:
-        try:
-            st = os.stat(root / n)
-        except OSError:
-            bad.append(n)
-            continue
-        if not stat.S_ISREG(st.st_mode) or st.st_size == 0:
-            bad.append(n)
-    return bad
-
-
-def _files_check(label: str, listfile: str, root: Path, names: list[str]) -> Check:
-    bad = _missing_or_empty(root, names)
-    if not bad:
-        return (label, True, f"all {len(names)} files listed in {listfile} present and non-empty")
-    shown = ", ".join(bad[:5]) + (", ..." if len(bad) > 5 else "")
-    return (label, False, f"{len(bad)} of {len(names)} files listed in {listfile} missing or empty: {shown}")
-
-
-def _verify_tum(entry: NamedSequence, path: Path) -> list[Check]:
-    checks: list[Check] = []
-    rgb_names: list[str] | None = None
-    for listfile, label in (("rgb.txt", "rgb files"), ("depth.txt", "depth files")):
-        try:
-            _, names, _ = read_file_list(path / listfile)
-        except (DataMissingError, DataFormatError) as e:
-            checks.append((listfile, False, str(e)))
-            continue
-        ok = bool(names)
-        checks.append((listfile, ok, f"{len(names)} entries" if ok else "no entries"))
-        checks.append(_files_check(label, listfile, path, names))
-        if listfile == "rgb.txt":
-            rgb_names = names
-    try:
-        gt = read_tum_trajectory(path / "groundtruth.txt")
-        checks.append(("groundtruth.txt", True, f"{len(gt)} poses"))
-    except (DataMissingError, DataFormatError) as e:
-        checks.append(("groundtruth.txt", False, str(e)))
-    if entry.rgb_frames is not None and rgb_names is not None:
-        n = len(rgb_names)
-        checks.append(("rgb frame count", n == entry.rgb_frames,
-                       f"{n} colour frames, expected {entry.rgb_frames}"))
-    return checks
-
-
-def _count(folder: Path, pred) -> int:
-    try:
-        with os.scandir(folder) as it:
-            return sum(1 for e in it if pred(e.name))
-    except OSError:
-        return 0
-
-
-def _verify_7scenes(path: Path) -> list[Check]:
-    seqs = sorted(p for p in path.iterdir() if p.is_dir() and re.fullmatch(r"seq-\d+", p.name))
-    if not seqs:
-        zips = sorted(path.glob("seq-*.zip"))
-        extra = f"; {len(zips)} seq-XX.zip archive(s) not extracted" if zips else ""
-        return [("seq-XX folders", False, f"no seq-XX folders in {path}{extra}")]
-    checks: list[Check] = [("seq-XX folders", True, f"{len(seqs)} sequences")]
-    for s in seqs:
-        nc = _count(s, lambda n: n.startswith("frame-") and n.endswith(".color.png"))
-        nd = _count(s, lambda n: n.startswith("frame-") and n.endswith(".depth.png"))
-        npz = _count(s, lambda n: n.startswith("frame-") and n.endswith(".pose.txt"))
-        ok = nc > 0 and nd == nc and npz == nc
-        checks.append((s.name, ok, f"{nc} frame-*.color.png, {nd} frame-*.depth.png, {npz} frame-*.pose.txt"))
-    return checks
-
-
-def _verify_replica(path: Path) -> list[Check]:
-    checks: list[Check] = []
-    res = path / "results"
-    if res.is_dir():
-        nf = _count(res, lambda n: n.startswith("frame") and n.lower().endswith((".jpg", ".png")))
-        nd = _count(res, lambda n: n.startswith("depth") and n.lower().endswith(".png"))
-        checks.append(("results/", nf > 0, f"{nf} colour frames (frame*), {nd} depth maps (depth*.png)"))
-    else:
-        nf = None
-        checks.append(("results/", False, f"folder {res} not found"))
-    traj = path / "traj.txt"
-    if traj.is_file():
-        with open(traj, "rb") as f:
-            n = sum(1 for line in f if line.strip())
-        ok = n > 0 and (not nf or n == nf)
-        checks.append(("traj.txt", ok, f"{n} poses" + (f" for {nf} frames" if nf else "")))
-    else:
-        checks.append(("traj.txt", False, f"file {traj} not found"))
-    return checks
-
-
-def _verify_scannet(path: Path) -> list[Check]:
-    checks: list[Check] = []
-    counts: dict[str, int] = {}
-    for sub in ("color", "depth", "pose", "intrinsic"):
-        d = path / sub
-        if d.is_dir():
-            counts[sub] = _count(d, lambda n: not n.startswith("."))
-            checks.append((f"{sub}/", counts[sub] > 0, f"{counts[sub]} files"))
-        else:
-            checks.append((f"{sub}/", False, f"folder {d} not found"))
-    if "color" in counts and "pose" in counts:
-        checks.append(("frame count", counts["color"] == counts["pose"],
-                       f"{counts['color']} colour images, {counts['pose']} poses"))
-    return checks
-
-
-def _verify_llff(path: Path) -> list[Check]:
-    pb = path / "poses_bounds.npy"
-    checks: list[Check] = [("poses_bounds.npy", pb.is_file() and pb.stat().st_size > 0,
-                            "present" if pb.is_file() else f"file {pb} not found")]
-    dirs = sorted(p for p in path.glob("images*") if p.is_dir())
-    if dirs:
-        detail = ", ".join(f"{d.name}/: {_count(d, lambda n: not n.startswith('.'))} files" for d in dirs)
-        checks.append(("images*/", all(_count(d, lambda n: not n.startswith(".")) > 0 for d in dirs), detail))
-    else:
-        checks.append(("images*/", False, f"no images*/ folder in {path}"))
-    return checks
-
-
 def verify_sequence(entry: NamedSequence, data_root: str | Path | None = None) -> VerifyReport:
     """Check that ``entry`` is complete on disk, without reading image pixels.
 
-    Missing folder: one failed ``folder`` check whose detail is :func:`fetch_command`. TUM: ``rgb.txt``,
-    ``depth.txt`` and ``groundtruth.txt`` parse, every listed file exists and is non-empty, and the colour
-    frame count equals ``entry.rgb_frames`` when known. 7-Scenes: ``seq-XX`` folders with matching numbers
-    of ``frame-*.color.png`` / ``.depth.png`` / ``.pose.txt``. Replica: ``results/`` and ``traj.txt`` (one
-    pose per frame). ScanNet: ``color/ depth/ pose/ intrinsic/``. LLFF: ``poses_bounds.npy`` and
-    ``images*/``. Always: the ``.sha256`` record written by :func:`download_sequence` (informational; it
-    fails only if ``entry.sha256`` is known and the record differs).
+    Missing folder: one failed ``folder`` check whose detail is :func:`fetch_command`. Otherwise the layout
+    check of the entry's format, registered with its reader (``ReaderSpec.verify``: each dataset family's module
+    checks the files its reader reads, e.g. :func:`~blurbench.datasets.tum.verify_tum`,
+    :func:`~blurbench.datasets.sevenscenes.verify_7scenes`), given ``entry.rgb_frames`` as the expected number of
+    colour frames; a format without one gets a non-empty-folder check. Always: the ``.sha256`` record written by
+    :func:`download_sequence` (informational; it fails only if ``entry.sha256`` is known and the record
+    differs).
     """
     path = sequence_dir(entry, data_root)
     if not path.is_dir():
         return VerifyReport(False, path, [("folder", False, fetch_command(entry, data_root))], entry.name)
     checks: list[Check] = [("folder", True, str(path))]
+    spec = READERS.get(entry.fmt)
     try:
-        if entry.fmt == "tum":
-            checks += _verify_tum(entry, path)
-        elif entry.fmt == "7scenes":
-            checks += _verify_7scenes(path)
-        elif entry.fmt == "replica":
-            checks += _verify_replica(path)
-        elif entry.fmt == "scannet":
-            checks += _verify_scannet(path)
-        elif entry.fmt == "llff":
-            checks += _verify_llff(path)
+        if spec is not None and spec.verify is not None:
+            checks += spec.verify(path, rgb_frames=entry.rgb_frames)
         else:
-            n = _count(path, lambda n: not n.startswith("."))
+            n = count_entries(path, lambda n: not n.startswith("."))
             checks.append(("content", n > 0, f"{n} entries (no structural checks for format {entry.fmt!r})"))
     except (OSError, BlurbenchError) as e:
         checks.append(("structure", False, f"{type(e).__name__}: {e}"))

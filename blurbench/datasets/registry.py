@@ -15,29 +15,42 @@ from .catalog import DEMO_NAME, CATALOG, fetch_command, find_named, sequence_dir
 @dataclass(frozen=True)
 class ReaderSpec:
     """``detect(path) -> bool`` recognises the layout; ``open(path, **options) -> Sequence`` reads it.
-    ``priority``: detectors run from high to low (specific layouts before generic folders)."""
+    ``priority``: detectors run from high to low (specific layouts before generic folders). ``verify(path,
+    rgb_frames=None) -> [(check, passed, detail), ...]`` checks a folder's layout the way ``open`` reads it, without
+    decoding images (``datasets verify`` / ``download.verify_sequence`` call it); ``None`` for layouts without one."""
 
     name: str
     description: str
     detect: Callable[[Path], bool]
     open: Callable[..., Sequence]
     priority: int = 0
+    verify: Callable[..., list[tuple[str, bool, str]]] | None = None
 
 
 READERS: dict[str, ReaderSpec] = {}
 
 
-def register_reader(name: str, description: str, detect: Callable[[Path], bool], priority: int = 0):
-    """Decorator registering ``open`` for format ``name``."""
+def register_reader(name: str, description: str, detect: Callable[[Path], bool], priority: int = 0,
+                    verify: Callable[..., list[tuple[str, bool, str]]] | None = None):
+    """Decorator registering ``open`` for format ``name`` (with the family's layout check ``verify``)."""
 
     def deco(fn: Callable[..., Sequence]) -> Callable[..., Sequence]:
-        READERS[name] = ReaderSpec(name, description, detect, fn, priority)
+        READERS[name] = ReaderSpec(name, description, detect, fn, priority, verify)
         return fn
 
     return deco
 
 
+def load_builtin_readers() -> None:
+    """Register the built-in readers: importing their modules does it (``readers`` imports every dataset family,
+    ``demo`` is the embedded scene). Called by :func:`detect_format` and :func:`open_sequence` (and on first access to
+    ``blurbench.datasets``' reader names) rather than at import, so that what needs only the catalogue (``blurbench
+    datasets list``) imports neither OpenCV nor torch."""
+    from . import demo, readers  # noqa: F401
+
+
 def detect_format(path: Path) -> str | None:
+    load_builtin_readers()
     for spec in sorted(READERS.values(), key=lambda s: -s.priority):
         try:
             if spec.detect(path):
@@ -55,6 +68,7 @@ def open_sequence(seq: str | Path, /, data_root: str | Path | None = None, fmt: 
     the reader (e.g. ``max_diff_s`` for TUM). A named sequence that is not on disk raises
     :class:`DataMissingError` whose message contains the command that fetches it.
     """
+    load_builtin_readers()
     if fmt is not None and fmt not in READERS:
         raise ConfigError(f"unknown format {fmt!r}; known: {', '.join(sorted(READERS))}")
     s = str(seq)

@@ -1,4 +1,5 @@
-"""TUM RGB-D benchmark layout: reader and writer.
+"""TUM RGB-D benchmark layout: detection, reader, layout check (:func:`verify_tum`) and writer (format ``tum``,
+detection priority 50).
 
 Layout (Sturm et al., IROS 2012)::
 
@@ -25,10 +26,13 @@ from ..io import write_image, write_json_atomic, write_text_atomic
 from ..trajectory import (Trajectory, associate_nearest, format_tum_rows, read_association_list,
                           read_file_list, read_tum_trajectory)
 from .base import Frame, Intrinsics, Sequence, depth_png_loader, rgb_file_loader
+from .common import Check, frame_count_check, listed, missing_or_empty
+from .registry import register_reader
 
 log = logging.getLogger(__name__)
 
 TUM_DEPTH_SCALE = 5000.0  # raw units per metre
+TUM_ASSOCIATION_MAX_DIFF_S = 0.02  # colour-depth pairing, seconds: the TUM tools' associate.py --max_difference default
 
 # Official calibration from the TUM RGB-D benchmark's "file formats" page (640x480; distortion k1 k2 p1 p2 k3).
 TUM_CAMERAS: dict[str, Intrinsics] = {
@@ -53,8 +57,45 @@ def camera_for_path(path: Path) -> tuple[str, Intrinsics]:
     return "ros_default", TUM_CAMERAS["ros_default"]
 
 
-def read_tum(path: str | Path, max_diff_s: float = 0.02, association_file: str | Path | None = None,
-             intrinsics: Intrinsics | None = None, require_depth: bool = True, strict: bool = False,
+def _files_check(label: str, listfile: str, root: Path, names: list[str]) -> Check:
+    bad = missing_or_empty(root, names)
+    if not bad:
+        return (label, True, f"all {len(names)} files listed in {listfile} present and non-empty")
+    return (label, False, f"{len(bad)} of {len(names)} files listed in {listfile} missing or empty: {listed(bad)}")
+
+
+def verify_tum(path: Path, rgb_frames: int | None = None) -> list[Check]:
+    """Layout check of a TUM RGB-D sequence folder (no image decoded): ``rgb.txt`` and ``depth.txt`` parse (as
+    :func:`read_tum` parses them) with at least one entry, every file they list exists and is non-empty,
+    ``groundtruth.txt`` parses, and the number of colour frames is ``rgb_frames`` when given."""
+    checks: list[Check] = []
+    rgb_names: list[str] | None = None
+    for listfile, label in (("rgb.txt", "rgb files"), ("depth.txt", "depth files")):
+        try:
+            _, names, _ = read_file_list(path / listfile)
+        except (DataMissingError, DataFormatError) as e:
+            checks.append((listfile, False, str(e)))
+            continue
+        ok = bool(names)
+        checks.append((listfile, ok, f"{len(names)} entries" if ok else "no entries"))
+        checks.append(_files_check(label, listfile, path, names))
+        if listfile == "rgb.txt":
+            rgb_names = names
+    try:
+        gt = read_tum_trajectory(path / "groundtruth.txt")
+        checks.append(("groundtruth.txt", True, f"{len(gt)} poses"))
+    except (DataMissingError, DataFormatError) as e:
+        checks.append(("groundtruth.txt", False, str(e)))
+    if rgb_names is not None:
+        checks += frame_count_check(len(rgb_names), rgb_frames)
+    return checks
+
+
+@register_reader("tum", "TUM RGB-D: rgb.txt, depth.txt, groundtruth.txt (depth 5000/m)", is_tum, priority=50,
+                 verify=verify_tum)
+def read_tum(path: str | Path, max_diff_s: float = TUM_ASSOCIATION_MAX_DIFF_S,
+             association_file: str | Path | None = None, intrinsics: Intrinsics | None = None,
+             require_depth: bool = True, strict: bool = False,
              name: str | None = None) -> Sequence:
     """Open a TUM RGB-D sequence folder. Frames are the colour images (with their associated depth when
     ``depth.txt`` exists; colour images with no depth within ``max_diff_s`` are dropped when

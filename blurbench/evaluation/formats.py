@@ -39,7 +39,7 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import ConfigError, DataFormatError, DataMissingError
-from ..geometry import make_T, nearest_rotation, quat_to_rotmat, rotmat_to_quat
+from ..geometry import RIGID_TOLERANCE, make_T, nearest_rotation, quat_to_rotmat, rigid_problem, rotmat_to_quat
 from ..io import write_text_atomic
 from ..trajectory import (QUAT_NORM_TOLERANCE, Trajectory, check_increasing, parse_finite_floats,
                           read_tum_trajectory, repeated_timestamp_mask, write_tum_trajectory)
@@ -48,7 +48,6 @@ log = logging.getLogger(__name__)
 
 FORMATS = ("tum", "kitti", "euroc")
 KITTI_FPS = 10.0
-ORTHONORMAL_TOLERANCE = 1e-3
 
 KITTI_FORMAT = "'r11 r12 r13 tx r21 r22 r23 ty r31 r32 r33 tz' (12 numbers per line, row-major [R|t])"
 KITTI_TIMES_FORMAT = "one timestamp in seconds per line, one line per pose"
@@ -90,15 +89,12 @@ def _data_fields(path: Path) -> Iterator[tuple[int, list[str]]]:
 
 
 def _check_rotation(path: Path, lineno: int, R: np.ndarray) -> np.ndarray:
-    """Reject ``R`` unless orthonormal within :data:`ORTHONORMAL_TOLERANCE` with det > 0; return its projection."""
-    dev = float(np.max(np.abs(R.T @ R - np.eye(3))))
-    if dev > ORTHONORMAL_TOLERANCE:
-        raise DataFormatError(path, f"rotation is not orthonormal (max |RᵀR − I| = {dev:.3g})", line=lineno,
-                              expected=f"a rotation matrix, orthonormal within {ORTHONORMAL_TOLERANCE:g}")
-    det = float(np.linalg.det(R))
-    if det < 0:
-        raise DataFormatError(path, f"rotation has determinant {det:.6f} (a reflection)", line=lineno,
-                              expected="a rotation matrix (determinant +1)")
+    """Reject ``R`` unless a rotation within :data:`blurbench.geometry.RIGID_TOLERANCE` (orthonormal, det > 0;
+    :func:`~blurbench.geometry.rigid_problem`); return its projection onto SO(3)."""
+    problem = rigid_problem(R)
+    if problem is not None:
+        raise DataFormatError(path, problem, line=lineno,
+                              expected=f"a rotation matrix (orthonormal within {RIGID_TOLERANCE:g}, determinant +1)")
     return nearest_rotation(R)
 
 

@@ -1,17 +1,17 @@
 """``blurbench report``: result files -> leaderboard (Markdown + a self-contained HTML page) and a regression
 check against a committed baseline.
 
-Inputs: ``metrics.json`` files written by ``blurbench eval`` (and later by ``blurbench slam``), found
-recursively under the given folders, and ``ranking.csv`` files of ``blurbench rank-metrics``. A *suite*
-(``reports/suite.yaml``) lists jobs that produce such results from data at hand — evaluations of trajectory
-files and blur synthesis on the embedded demo scene — so CI can rebuild the leaderboard from scratch.
+Inputs: ``metrics.json`` files written by ``blurbench eval`` and ``blurbench slam``, found recursively under the
+given folders, and ``ranking.csv`` files of ``blurbench rank-metrics``. This module only reads results: the jobs of a
+*suite* (``reports/suite.yaml``) that produce them from data at hand, so CI can rebuild the leaderboard from
+scratch, run in :mod:`blurbench.suite` (above SLAM, synthesis and this harness: ARCHITECTURE.md, Layers).
 
 Baseline (``reports/baseline.json``): ``{entry: {metric: {"value": v, "tol": t, "rel": r, "better": "lower" |
 "higher" | "equal"}}}``. A figure regresses when it is worse than its baseline value by more than
 ``max(tol, rel · |value|)``; an ``equal`` figure (the study's winning metric) regresses when it changes. For entries
 made by running a system (``slam/...``) ``rel`` comes from the measured run-to-run spread: ``blurbench report
---suite ... --measure-spread N`` reruns those jobs with N seeds and writes the per-figure standard deviation
-(``reports/spread.json``), and ``--update-baseline`` sets ``rel = max(REL_FLOOR, K_SPREAD · spread / |value|)``.
+--suite ... --measure-spread N`` reruns those jobs with N seeds (:func:`blurbench.suite.measure_spread`) and writes
+the per-figure standard deviation (``reports/spread.json``), and ``--update-baseline`` sets ``rel = max(REL_FLOOR, K_SPREAD · spread / |value|)``.
 
 Data kinds: every entry is ``synthetic`` (a rendered scene), ``semi-synthetic`` (real frames, synthesized blur),
 ``real`` or ``unspecified`` (from the suite job's ``data_kind``, else the result's contract); the leaderboard has one
@@ -24,18 +24,13 @@ import base64
 import csv
 import html
 import json
-import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from ..errors import ConfigError, DataFormatError
 from ..io import write_text_atomic
-
-log = logging.getLogger(__name__)
 
 # BRIEF §5 / the paper's tables: reference figures, shown beside ours and labelled as the paper's.
 PAPER_REFERENCE: list[dict[str, Any]] = [
@@ -279,7 +274,7 @@ def write_leaderboard(entries: list[Entry], out_dir: str | Path) -> tuple[Path, 
 # baseline
 
 
-def _flat(m: dict[str, Any]) -> dict[str, Any]:
+def trackable(m: dict[str, Any]) -> dict[str, Any]:
     """An entry's trackable figures: the top-level ones and the held-out block as ``heldout_*``."""
     out = dict(m)
     h = m.get("heldout") or {}
@@ -290,7 +285,8 @@ def _flat(m: dict[str, Any]) -> dict[str, Any]:
 def make_baseline(entries: list[Entry], spread: dict[str, dict[str, dict[str, float]]] | None = None
                   ) -> dict[str, dict[str, dict[str, Any]]]:
     """The tracked figures of ``entries`` with their tolerances (module docstring). ``spread``: the output of
-    :func:`measure_spread` (per entry and figure ``{"spread": std, "n": seeds}``) for run entries."""
+    :func:`blurbench.suite.measure_spread` (per entry and figure ``{"spread": std, "n": seeds}``) for run
+    entries."""
     base: dict[str, dict[str, dict[str, Any]]] = {}
     for e in entries:
         if e.metrics.get("kind") == "ranking":
@@ -299,7 +295,7 @@ def make_baseline(entries: list[Entry], spread: dict[str, dict[str, dict[str, fl
                 base[e.name] = figs
             continue
         run = e.name.startswith("slam/")
-        m = _flat(e.metrics)
+        m = trackable(e.metrics)
         figs = {}
         for k, better in TRACKED.items():
             v = m.get(k)
@@ -347,7 +343,7 @@ def check_baseline(entries: list[Entry], baseline: dict[str, dict[str, dict[str,
         if e is None:
             problems.append(f"{name}: missing (in the baseline, not in the results)")
             continue
-        m = _flat(e.metrics)
+        m = trackable(e.metrics)
         for k, spec in figs.items():
             v = m.get(k)
             if spec.get("better") == "equal":
@@ -363,139 +359,3 @@ def check_baseline(entries: list[Entry], baseline: dict[str, dict[str, dict[str,
                 problems.append(f"{name}: {k} = {v:.6g}, baseline {spec['value']:.6g} ({spec['better']} is better, "
                                 f"tolerance {tol:.3g} = max({spec.get('tol', 0):g}, {spec.get('rel', 0):g} x value))")
     return problems
-
-
-# ----------------------------------------------------------------------------------------------------------
-# suites
-
-
-def run_suite(suite_path: str | Path, work_dir: str | Path, shared_data: str | Path | None = None,
-              progress: bool = True, seed: int | None = None, kinds: tuple[str, ...] | None = None) -> list[str]:
-    """Run the jobs of a suite file into ``work_dir``; returns the result folders written.
-
-    Job kinds: ``eval`` (``est``, ``gt`` and any EvalConfig option, or ``renders``/``gt_images``), ``slam``
-    (``seq``, optional ``demo: {frames, blur, ...}`` and any SlamConfig option; its ``metrics.json`` is the result),
-    ``synthesize`` (``seq`` + SynthConfig options, then the blurry frames are scored against the sharp ground
-    truth: the "no deblurring" floor) and ``rank`` (``pairs``: pair datasets, ``metrics``: names; the detector
-    study, written as ``ranking.csv`` and friends). Paths may use ``{shared}`` for the shared data folder and ``{work}``;
-    a job whose inputs are missing is skipped with a warning (the baseline check then reports it). ``data_kind``
-    (``synthetic``, ``semi-synthetic``, ``real``) is recorded in the result's contract; ``slam`` jobs find theirs.
-
-    ``seed``: run the ``slam`` jobs with this seed (SLAM and demo synthesis) instead of theirs; ``kinds``: only jobs
-    of these kinds (:func:`measure_spread` reruns the ``slam`` jobs).
-    """
-    from ..config import build_config
-    from ..datasets import open_sequence
-    from ..synth import SynthConfig, synthesize
-    from .run import EvalConfig, evaluate, write_results
-
-    suite_path = Path(suite_path)
-    spec = yaml.safe_load(suite_path.read_text()) or {}
-    shared = Path(shared_data) if shared_data else (suite_path.resolve().parents[2] / "shared" / "data")
-    work = Path(work_dir)
-    work.mkdir(parents=True, exist_ok=True)
-    done = []
-
-    def sub(v):
-        return v.format(shared=shared, work=work) if isinstance(v, str) else v
-
-    def stamp(out: Path, data_kind: str | None, source: str) -> None:
-        import json
-
-        from ..io import write_json_atomic
-
-        mj = out / "metrics.json"
-        m = json.loads(mj.read_text())
-        m.setdefault("contract", {})
-        if data_kind:
-            m["contract"]["data_kind"] = data_kind
-        m["contract"].setdefault("source", source)
-        write_json_atomic(mj, m)
-
-    for job in spec.get("jobs", []):
-        job = {k: sub(v) for k, v in job.items()}
-        name, kind = job.pop("name"), job.pop("kind")
-        data_kind = job.pop("data_kind", None)
-        if kinds is not None and kind not in kinds:
-            continue
-        out = work / name
-        missing = [job[k] for k in ("est", "gt", "seq", "renders", "gt_images") if k in job and
-                   not str(job[k]).startswith("demo") and not Path(job[k]).exists()]
-        if missing:
-            log.warning("suite job %s skipped: missing %s", name, ", ".join(map(str, missing)))
-            continue
-        if kind == "eval":
-            args = {k: job.pop(k, None) for k in ("est", "gt", "renders", "gt_images", "keyframes")}
-            res = evaluate(args["est"], args["gt"], build_config(EvalConfig, job), renders=args["renders"],
-                           gt_images=args["gt_images"], keyframes=args["keyframes"])
-            write_results(res, out)
-            stamp(out, data_kind, "external estimate")
-        elif kind == "synthesize":
-            seq_opts = job.pop("seq_options", {}) or {}
-            seq = open_sequence(job.pop("seq"), **seq_opts)
-            syn = work / f"{name}-data"
-            cfg = build_config(SynthConfig, job)
-            synthesize(seq, cfg, syn, resume=True, progress=progress)
-            if cfg.pairs:
-                renders, gts = syn / "blur", syn / "sharp"
-            else:
-                renders, gts = syn / "rgb", syn / "sharp"
-            write_results(evaluate(None, None, EvalConfig(), renders=renders, gt_images=gts), out)
-            stamp(out, data_kind or ("synthetic" if seq.format == "demo" else "semi-synthetic"), "synthesis")
-        elif kind == "rank":
-            from ..metrics.rank import load_pairs, rank_metrics
-
-            pairs = [p for src in job.pop("pairs") for p in load_pairs(sub(src))]
-            rank_metrics(pairs, out, metrics=job.pop("metrics", None), n_boot=int(job.pop("bootstrap", 200)),
-                         cache=None, progress=progress)
-        elif kind == "slam":
-            from ..slam import DemoInput, SlamConfig, open_slam_input, run_slam
-
-            demo_opts = dict(job.pop("demo", None) or {})
-            if seed is not None:
-                job["seed"], demo_opts["seed"] = seed, seed
-            demo = DemoInput(**demo_opts)
-            spec_seq = job.pop("seq")
-            cfg = build_config(SlamConfig, job)
-            seq = open_slam_input(spec_seq, out, cfg.width, cfg.height, demo, progress=progress)
-            if (out / "checkpoint.pt").exists() or (out / "metrics.json").exists():
-                import shutil
-
-                shutil.rmtree(out)
-            run_slam(seq, cfg, out, progress=progress)
-        else:
-            raise ConfigError(f"{suite_path}: job {name}: unknown kind {kind!r} (eval, synthesize, rank or slam)")
-        done.append(str(out))
-    return done
-
-
-def measure_spread(suite_path: str | Path, work_dir: str | Path, seeds: int = 3,
-                   shared_data: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
-    """Rerun the suite's ``slam`` jobs with seeds ``0 .. seeds-1`` (into ``work_dir/s<k>``, with the ``synthesize``
-    jobs whose outputs they read) and return, per ``slam`` entry and tracked figure, ``{"mean", "spread" (sample
-    std), "n", "values"}`` — the run-to-run spread the baseline's relative tolerances come from. ``work_dir`` must
-    not lie inside a folder the leaderboard collects (these runs are not entries)."""
-    import numpy as np
-    import yaml
-
-    if seeds < 2:
-        raise ConfigError("measuring a spread needs at least 2 seeds")
-    jobs = (yaml.safe_load(Path(suite_path).read_text()) or {}).get("jobs") or []
-    slam_names = {j.get("name") for j in jobs if j.get("kind") == "slam"}
-    per: dict[str, dict[str, list[float]]] = {}
-    for k in range(seeds):
-        run_suite(suite_path, Path(work_dir) / f"s{k}", shared_data, progress=progress, seed=k,
-                  kinds=("synthesize", "slam"))
-        for e in collect([Path(work_dir) / f"s{k}"]):
-            if e.name not in slam_names:
-                continue
-            m = _flat(e.metrics)
-            for fig in TRACKED:
-                v = m.get(fig)
-                if isinstance(v, (int, float)) and not isinstance(v, bool):
-                    per.setdefault(e.name, {}).setdefault(fig, []).append(float(v))
-    out: dict[str, Any] = {}
-    for name, figs in per.items():
-        out[name] = {fig: {"mean": float(np.mean(v)), "spread": float(np.std(v, ddof=1)), "n": len(v),
-                           "values": v} for fig, v in figs.items() if len(v) >= 2}
-    return out

@@ -21,7 +21,7 @@ from .. import __version__
 from ..errors import ConfigError, DataFormatError
 from ..io import write_json_atomic, write_text_atomic
 from ..trajectory import Trajectory
-from .trajectory_metrics import TrajectoryEvaluation, evaluate_trajectory
+from .trajectory_metrics import ASSOCIATION_MAX_DIFF_S, MIN_ALIGNMENT_POSES, TrajectoryEvaluation, evaluate_trajectory
 
 SCHEMA = "blurbench.metrics.v1"
 
@@ -31,7 +31,8 @@ class EvalConfig:
     """Options of ``blurbench eval`` (units and defaults in each help text)."""
 
     alignment: str = field(default="se3", metadata={"help": "se3 (RGB-D), sim3 (monocular: Umeyama with scale) or none"})
-    max_diff_s: float = field(default=0.01, metadata={"help": "association: maximum timestamp difference, seconds"})
+    max_diff_s: float = field(default=ASSOCIATION_MAX_DIFF_S,
+                              metadata={"help": "association: maximum timestamp difference, seconds"})
     offset_s: float = field(default=0.0, metadata={"help": "time offset added to the estimate's timestamps, seconds"})
     n_align: int | None = field(default=None, metadata={"help": "align on the first N associated poses only "
                                                                 "(unset: all)"})
@@ -98,7 +99,7 @@ def evaluate(est_path: str | Path | None, gt_path: str | Path | None, cfg: EvalC
         if keyframes is not None:
             kf_t = _read_keyframe_times(Path(keyframes))
             keep = np.array([np.min(np.abs(kf_t - t)) <= cfg.max_diff_s for t in est.timestamps_s])
-            if keep.sum() < 3:
+            if keep.sum() < MIN_ALIGNMENT_POSES["sim3"]:  # enough keyframe poses for any alignment
                 raise DataFormatError(keyframes, f"only {int(keep.sum())} estimated poses lie within {cfg.max_diff_s} s "
                                       "of a keyframe timestamp",
                                       expected="keyframe timestamps (seconds) in the first column")
@@ -170,6 +171,22 @@ def write_results(result: dict[str, Any], out_dir: str | Path, plots: bool = Tru
         written.append(out / "per_image.csv")
     write_json_atomic(out / "metrics.json", serial)
     return written
+
+
+def run_eval(est_path: str | Path | None, gt_path: str | Path | None, out_dir: str | Path,
+             cfg: EvalConfig | None = None, renders: str | Path | None = None, gt_images: str | Path | None = None,
+             keyframes: str | Path | None = None) -> tuple[dict[str, Any], list[Path]]:
+    """``blurbench eval --out DIR``: :func:`evaluate`, :func:`write_results` (plots when ``cfg.plots``) and the
+    effective configuration with its inputs as ``config.yaml``; returns the result and the files written."""
+    from ..config import write_config
+
+    cfg = cfg or EvalConfig()
+    result = evaluate(est_path, gt_path, cfg, renders=renders, gt_images=gt_images, keyframes=keyframes)
+    written = write_results(result, out_dir, plots=cfg.plots)
+    inputs = {"est": est_path, "gt": gt_path, "renders": renders, "gt_images": gt_images, "keyframes": keyframes}
+    write_config(Path(out_dir) / "config.yaml", cfg,
+                 extra={k: None if v is None else str(v) for k, v in inputs.items()})
+    return result, written + [Path(out_dir) / "config.yaml"]
 
 
 def format_table(result: dict[str, Any]) -> str:

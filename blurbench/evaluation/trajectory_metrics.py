@@ -29,13 +29,18 @@ from ..geometry import invert_T
 from ..trajectory import Trajectory
 
 ALIGNMENTS = ("se3", "sim3", "none")
+MIN_ALIGNMENT_POSES = {"sim3": 3, "se3": 2, "none": 1}
+"""The fewest associated poses each alignment accepts (a similarity needs three positions for its scale)."""
+ASSOCIATION_MAX_DIFF_S = 0.01
+"""Default largest timestamp difference of an associated pair, seconds: evo's ``t_max_diff`` default (10 ms, a
+third of a 30 Hz frame interval)."""
 
 
 class EvaluationError(BlurbenchError, ValueError):
     """The trajectories cannot be evaluated as asked (no overlap, too few poses, ...)."""
 
 
-def associate(ref: Trajectory, est: Trajectory, max_diff_s: float = 0.01, offset_s: float = 0.0
+def associate(ref: Trajectory, est: Trajectory, max_diff_s: float = ASSOCIATION_MAX_DIFF_S, offset_s: float = 0.0
               ) -> tuple[np.ndarray, np.ndarray]:
     """Indices ``(i_ref, i_est)`` of associated poses (evo's nearest-time rule, see the module docstring).
     ``offset_s`` is added to the estimate's timestamps."""
@@ -164,7 +169,8 @@ class TrajectoryEvaluation:
                 "R_align": self.R_align.tolist(), "t_align": self.t_align.tolist()}
 
 
-def evaluate_trajectory(ref: Trajectory, est: Trajectory, alignment: str = "se3", max_diff_s: float = 0.01,
+def evaluate_trajectory(ref: Trajectory, est: Trajectory, alignment: str = "se3",
+                        max_diff_s: float = ASSOCIATION_MAX_DIFF_S,
                         offset_s: float = 0.0, n_align: int | None = None, rpe_delta: float = 1,
                         rpe_unit: str = "f") -> TrajectoryEvaluation:
     """Associate, align and score ``est`` against ``ref`` (see the module docstring)."""
@@ -177,7 +183,7 @@ def evaluate_trajectory(ref: Trajectory, est: Trajectory, alignment: str = "se3"
             f"no associated poses: reference spans {ref.timestamps_s[0]:.3f}–{ref.timestamps_s[-1]:.3f} s, "
             f"estimate {est.timestamps_s[0] + offset_s:.3f}–{est.timestamps_s[-1] + offset_s:.3f} s (with offset "
             f"{offset_s} s), max difference {max_diff_s} s; check the time base or pass --offset / --max-diff")
-    need = 3 if alignment == "sim3" else (2 if alignment == "se3" else 1)
+    need = MIN_ALIGNMENT_POSES[alignment]
     if n < need:
         raise EvaluationError(f"{alignment} alignment needs at least {need} associated poses, got {n}")
     Q = ref.T_wc[i_ref]

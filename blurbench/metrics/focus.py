@@ -100,8 +100,11 @@ from __future__ import annotations
 
 from math import comb
 
-import cv2
 import numpy as np
+
+from ..lazy import lazy_module
+
+cv2 = lazy_module("cv2")
 
 from .registry import MetricUndefined, register_metric
 
@@ -331,9 +334,19 @@ _LD2 = np.array([[1.0, 0.0, 0.0], [0.0, -2.0, 0.0], [0.0, 0.0, 1.0]]) / np.sqrt(
 
 @_reg("lapv", ("laplacian_variance",), "Pech-Pacheco et al. (2000) Diatom autofocusing in brightfield "
       "microscopy: a comparative study, ICPR", (0.0, 16.0))
-def laplacian_variance(x: np.ndarray) -> float:
-    """Variance of the Laplacian: population variance of I*[0 1 0; 1 -4 1; 0 1 0]."""
-    return float(np.var(_corr(x, _LAP4)))
+def laplacian_variance(x: np.ndarray, border: str = "valid") -> float:
+    """Variance of the Laplacian: population variance of I*[0 1 0; 1 -4 1; 0 1 0].
+
+    border: which pixels the variance runs over — ``"valid"`` (default, the convention of every operator here):
+    those whose 3x3 support lies inside the image; ``"reflect101"``: every pixel, the image mirrored about its edge
+    pixels (OpenCV's ``BORDER_REFLECT_101``), i.e. ``cv2.Laplacian(I, cv2.CV_64F).var()`` — the Unblur-SLAM
+    authors' deblurring success test, which :func:`blurbench.slam.frontend.laplacian_ratio` reproduces. The two
+    differ only by the one-pixel frame (≈ 2(H+W)/(HW) of the pixels)."""
+    if border == "valid":
+        return float(np.var(_corr(x, _LAP4)))
+    if border == "reflect101":
+        return float(np.var(cv2.filter2D(x, cv2.CV_64F, _LAP4, borderType=cv2.BORDER_REFLECT_101)))
+    raise ValueError(f"laplacian_variance: border must be 'valid' or 'reflect101', not {border!r}")
 
 
 @_reg("lapm", ("modified_laplacian",), "Nayar & Nakagawa (1994) Shape from focus, IEEE TPAMI 16(8)", (0.0, 4.0))

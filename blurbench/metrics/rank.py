@@ -10,7 +10,8 @@ Inputs (:func:`load_pairs`):
 
 Outputs (``--out DIR``): ``scores.csv`` (pair, metric, sharp_score, blur_score), ``ranking.csv``,
 ``ranking_by_group.csv`` (by blur type, by blur-amount tercile, by source), ``ranking.md``,
-``consistency.png``, ``distributions.png``, ``roc.png`` + ``roc.csv`` (the winner's ROC) and ``detector.json``.
+``consistency.png``, ``distributions.png``, ``roc.png`` + ``roc.csv`` (the winner's ROC) and ``detector.json``
+(the format: :mod:`blurbench.metrics.detector`).
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ import numpy as np
 
 from .. import __version__
 from ..errors import ConfigError, DataFormatError, DataMissingError
-from ..io import IMAGE_EXTENSIONS, atomic_path, write_json_atomic, write_text_atomic
+from ..io import IMAGE_EXTENSIONS, atomic_path, write_text_atomic
+from .detector import CALIBRATION_METHOD, Calibration, DetectorFile
 from .registry import resolve
 from .scoring import default_cache_path, offline_panel, score_files
 from .study import calibrate_threshold, pair_statistics, rank
@@ -110,7 +112,16 @@ def _pairs_from_annotations(seq_arg: str, annotations: Path, max_gap_s: float) -
     return pairs
 
 
-def load_pairs(path: str | Path, annotations: str | Path | None = None, max_gap_s: float = 0.5) -> list[Pair]:
+ANNOTATION_MAX_GAP_S = 0.5
+"""Default largest time between a frame and the annotated sharp frame it is paired with, seconds (15 frames at
+30 Hz)."""
+AMOUNT_GROUP_MIN_PAIRS = 6
+"""Pairs with a blur amount needed before the study also groups them by amount tercile (at least two per
+tercile)."""
+
+
+def load_pairs(path: str | Path, annotations: str | Path | None = None,
+               max_gap_s: float = ANNOTATION_MAX_GAP_S) -> list[Pair]:
     """Pairs from any of the three inputs (module docstring). Missing image files are listed in one error."""
     root = Path(path)
     if annotations is not None:
@@ -155,7 +166,7 @@ def _groups(pairs: list[Pair]) -> dict[str, list[int]]:
         g.setdefault(f"source={p.source}", []).append(k)
     amounts = np.array([p.amount if p.amount is not None else np.nan for p in pairs])
     ok = np.isfinite(amounts)
-    if ok.sum() >= 6:
+    if ok.sum() >= AMOUNT_GROUP_MIN_PAIRS:
         q1, q2 = np.quantile(amounts[ok], [1 / 3, 2 / 3])
         for k, a in enumerate(amounts):
             if np.isfinite(a):
@@ -167,10 +178,18 @@ def _groups(pairs: list[Pair]) -> dict[str, list[int]]:
 
 def rank_metrics(pairs: list[Pair], out_dir: str | Path, metrics: list[str] | None = None, workers: int = 1,
                  n_boot: int = 1000, seed: int = 0, cache: Path | None | str = "default",
-                 progress: bool = True) -> dict[str, Any]:
-    """Run the study on ``pairs`` and write every output into ``out_dir``; returns the summary."""
+                 progress: bool = True, inputs: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Run the study on ``pairs`` and write every output into ``out_dir``, ``config.yaml`` (these arguments)
+    included; returns the summary. ``inputs``: where the pairs came from (e.g. the :func:`load_pairs` arguments),
+    recorded at the top of ``config.yaml``."""
+    import yaml
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "config.yaml", yaml.safe_dump(
+        {**(inputs or {}), "num_pairs": len(pairs), "metrics": list(metrics) if metrics else "offline panel",
+         "bootstrap": n_boot, "seed": seed, "workers": workers,
+         "cache": str(cache) if cache not in (None, "default") else cache is not None}, sort_keys=False))
     names = [resolve(m).name for m in (metrics or offline_panel())]
     if not names:
         raise ConfigError("no metric to rank")
@@ -230,21 +249,19 @@ def rank_metrics(pairs: list[Pair], out_dir: str | Path, metrics: list[str] | No
         m = best["metric"]
         s, b, ok = native[m]
         th = calibrate_threshold(s[ok], b[ok], resolve(m).lower_better)
-        detector = {"schema": "blurbench.detector.v1", "metric": m, "lower_better": resolve(m).lower_better,
-                    "threshold": th.threshold, "blurry_when": th.blurry_when,
-                    "rule": f"a frame is blurry when {m} {'<' if th.blurry_when == 'below' else '>'} {th.threshold:.6g}",
-                    "calibration": {"method": "maximum balanced accuracy over the pooled sharp (positive) and blurry "
-                                              "images of the pairs", "balanced_accuracy": th.balanced_accuracy,
-                                    "tpr": th.tpr, "tnr": th.tnr, "auc": th.auc, "pairs": int(ok.sum())},
-                    "consistency": best["consistency"], "accuracy": best["accuracy"],
-                    "effect_size": best["effect_size"], "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                    "blurbench": __version__, "data": sorted({p.source for p in pairs})}
-        write_json_atomic(out / "detector.json", detector)
+        detector = DetectorFile(
+            metric=m, lower_better=resolve(m).lower_better, threshold=th.threshold, blurry_when=th.blurry_when,
+            calibration=Calibration(CALIBRATION_METHOD, th.balanced_accuracy, th.tpr, th.tnr, th.auc, int(ok.sum())),
+            consistency=float(best["consistency"]), accuracy=float(best["accuracy"]),
+            effect_size=float(best["effect_size"]), created=time.strftime("%Y-%m-%dT%H:%M:%S"), blurbench=__version__,
+            data=tuple(sorted({p.source for p in pairs})))
+        detector.write(out / "detector.json")
         write_text_atomic(out / "roc.csv", "false_positive_rate,true_positive_rate\n" +
                           "".join(f"{a!r},{b!r}\n" for a, b in zip(th.roc_fpr, th.roc_tpr)))
         _plots(out, ranking, native, th, m)
     write_text_atomic(out / "ranking.md", ranking_markdown(ranking, len(pairs), detector))
-    return {"pairs": len(pairs), "metrics": len(names), "ranking": ranking, "detector": detector}
+    return {"pairs": len(pairs), "metrics": len(names), "ranking": ranking,
+            "detector": detector.to_dict() if detector else None}
 
 
 def _write_csv(path: Path, rows: list[dict[str, Any]], cols: list[str]) -> None:
@@ -257,7 +274,7 @@ def _write_csv(path: Path, rows: list[dict[str, Any]], cols: list[str]) -> None:
     write_text_atomic(path, buf.getvalue())
 
 
-def ranking_markdown(ranking: list[dict[str, Any]], n_pairs: int, detector: dict | None) -> str:
+def ranking_markdown(ranking: list[dict[str, Any]], n_pairs: int, detector: DetectorFile | None) -> str:
     def f(v, d=2):
         return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{d}f}"
 
@@ -275,9 +292,9 @@ def ranking_markdown(ranking: list[dict[str, Any]], n_pairs: int, detector: dict
     lines += ["", "Paper (Table iqa_metrics, real + semi-synthetic pairs): ARNIQA-CSIQ 92.93 % / d 37.01 / consistency "
               "34.39; MANIQA-KADID 96.55 / 6.35 / 6.13; CLIPIQA+ 96.58 / 2.26 / 2.18; MUSIQ 95.13 / 2.14 / 2.03; "
               "BRISQUE 79.78 / 1.33 / 1.06 — reported by the authors on their data, not measured here."]
-    if detector:
-        lines += ["", f"Detector: **{detector['metric']}** — {detector['rule']} (balanced accuracy "
-                      f"{detector['calibration']['balanced_accuracy']:.3f}, AUC {detector['calibration']['auc']:.3f})."]
+    if detector is not None:
+        lines += ["", f"Detector: **{detector.metric}** — {detector.rule} (balanced accuracy "
+                      f"{detector.calibration.balanced_accuracy:.3f}, AUC {detector.calibration.auc:.3f})."]
     return "\n".join(lines) + "\n"
 
 

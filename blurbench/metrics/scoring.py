@@ -16,8 +16,6 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, Iterable
 
-import numpy as np
-
 from .. import __version__
 from ..errors import ConfigError, DataMissingError
 from ..io import IMAGE_EXTENSIONS, list_images, read_rgb
@@ -189,7 +187,3 @@ def summarise_failures(rows: list[dict[str, Any]]) -> dict[str, int]:
             for m in json.loads(r["errors"]):
                 counts[m] = counts.get(m, 0) + 1
     return counts
-
-
-def scores_matrix(rows: list[dict[str, Any]], metrics: list[str]) -> np.ndarray:
-    return np.array([[np.nan if r[m] is None else r[m] for m in metrics] for r in rows], dtype=np.float64)

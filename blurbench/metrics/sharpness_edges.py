@@ -75,11 +75,15 @@ the sRGB image, see :mod:`.registry`) and works on ``I = 255 x`` where the metho
 
 from __future__ import annotations
 
-import numpy as np
-from scipy import ndimage as ndi
-from scipy import sparse
+import functools
 
+import numpy as np
+
+from ..lazy import lazy_module
 from .registry import MetricUndefined, register_metric
+
+ndi = lazy_module("scipy.ndimage")
+sparse = lazy_module("scipy.sparse")
 
 # ---------------------------------------------------------------------------------------------------------------
 # shared edge machinery (JNB / CPBD)
@@ -284,7 +288,12 @@ def _polar_average_matrix(m: int) -> np.ndarray:
 
 
 # sparse (each radius touches ~2 pi r * 4 spectrum samples): single-threaded, no BLAS oversubscription
-_S3_POLAR = sparse.csr_matrix(_polar_average_matrix(_S3_M))
+@functools.cache
+def _s3_polar():
+    """The sparse polar-averaging matrix of S3's spectrum (built on first use)."""
+    return sparse.csr_matrix(_polar_average_matrix(_S3_M))
+
+
 _S3_LOGF = np.log(np.arange(1, _S3_M // 2 + 1) / _S3_M)
 _S3_WINDOW = np.outer(*(2 * [0.5 * (1.0 - np.cos(2.0 * np.pi * np.arange(1, _S3_M + 1) / (_S3_M + 1)))]))
 
@@ -307,7 +316,7 @@ def _s3_spectral(img: np.ndarray) -> np.ndarray:
             continue
         b = blocks[i][active] * _S3_WINDOW
         mag = np.abs(np.fft.fft2(b)).reshape(b.shape[0], m * m)
-        z = np.asarray(_S3_POLAR @ mag.T).T
+        z = np.asarray(_s3_polar() @ mag.T).T
         logz = np.log(np.maximum(z, 1e-300))
         slope = ((logz - logz.mean(axis=1, keepdims=True)) @ xc) / np.sum(xc * xc)
         alpha = -slope

@@ -97,10 +97,12 @@ and Haar transforms are written out below).
    PyWavelets convention) is used, under which the paper's threshold 35 lets a blurred edge register at level
    2 or 3 while ``Emax_1`` falls below 35 (rule 5 works as intended). In it a step edge grows across levels
    (x2 per level), so sharp steps fall under rule 3 with ``Emax_1 > 35`` (counted as sharp) and rule 2 fires
-   almost only for sub-pixel structures; Per is then about 0.004–0.04 for sharp photographs, below the
-   paper's MinZero = 0.05, which is why Per is not registered as a metric. ``normalisation="l1"`` (each level
+   almost only for sub-pixel structures; Per is then 0–0.06 (median 0.03, 11 of 12 below the paper's
+   MinZero = 0.05) on the twelve sample images of ``skimage.data`` (camera, astronaut, coffee, chelsea,
+   rocket, coins, page, text, brick, grass, gravel, immunohistochemistry; grey = MATLAB weights), which is
+   why Per is not registered as a metric. ``normalisation="l1"`` (each level
    averages, ``LL = (a+b+c+d)/4``, details ``(+-a+-b+-c+-d)/4``: step constant, Dirac decreasing across
-   levels, as the paper's rule 2 assumes) makes Per informative (0.3–0.6 on sharp photographs) but then a
+   levels, as the paper's rule 2 assumes) makes Per informative (0.24–0.76 on those twelve images) but then a
    blurred edge must exceed 70 grey levels within 8 px to be an edge at all, and BlurExtent saturates by
    Gaussian sigma = 2.
 """
@@ -110,11 +112,13 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-import scipy.fft as sfft
-from scipy import ndimage
-from scipy.special import gammaln, log_ndtr
 
+from ..lazy import lazy_module
 from .registry import MetricUndefined, register_metric
+
+sfft = lazy_module("scipy.fft")
+ndimage = lazy_module("scipy.ndimage")
+_special = lazy_module("scipy.special")
 
 _WORKERS = -1  # scipy.fft: use every core
 
@@ -359,7 +363,13 @@ def mlv_map(x: np.ndarray) -> np.ndarray:
 
 
 _GGD_SHAPES = np.arange(0.2, 10.0 + 1e-9, 0.001)
-_GGD_RATIO = np.exp(gammaln(1.0 / _GGD_SHAPES) + gammaln(3.0 / _GGD_SHAPES) - 2.0 * gammaln(2.0 / _GGD_SHAPES))
+
+
+@lru_cache(maxsize=1)
+def _ggd_ratio() -> np.ndarray:
+    """Gamma(1/a) Gamma(3/a) / Gamma(2/a)^2 over ``_GGD_SHAPES`` (from log-gammas: no overflow)."""
+    gl = _special.gammaln
+    return np.exp(gl(1.0 / _GGD_SHAPES) + gl(3.0 / _GGD_SHAPES) - 2.0 * gl(2.0 / _GGD_SHAPES))
 
 
 def ggd_fit(v: np.ndarray) -> tuple[float, float]:
@@ -373,7 +383,7 @@ def ggd_fit(v: np.ndarray) -> tuple[float, float]:
     if e == 0.0:
         return float("nan"), 0.0
     rho = s2 / e ** 2
-    g = float(_GGD_SHAPES[np.argmin(np.abs(rho - _GGD_RATIO))])
+    g = float(_GGD_SHAPES[np.argmin(np.abs(rho - _ggd_ratio()))])
     return g, float(np.sqrt(s2))
 
 
@@ -461,7 +471,7 @@ def sharpness_index(x: np.ndarray, periodic: bool = True) -> float:
     if not sigma > 0.0:
         raise MetricUndefined("sharpness_index is undefined for a constant image (TV variance 0)")
     # Phi in the paper is the Gaussian tail, Phi(t) = P(Z > t) = ndtr(-t)
-    return float(-log_ndtr((tv - mu) / sigma) / np.log(10.0))
+    return float(-_special.log_ndtr((tv - mu) / sigma) / np.log(10.0))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -154,7 +154,7 @@ def bench_mapping(width: int = 320, height: int = 240, n: int = 20000, iteration
     median wall time per iteration of each phase (``render`` forward, ``loss`` forward incl. SSIM, ``backward``,
     ``adam``), measured in the same run.
     """
-    from ..evaluation.images import ssim_torch
+    from ..ssim import ssim_torch
     from .dispatch import resolve_backend
 
     name = backend if backend == "native:torch" else resolve_backend(backend, torch.device("cpu"), torch.float32)

@@ -4,8 +4,8 @@
 between consecutive frames. ``Odometry.compute(src, dst)`` returns ``Rt`` with ``Rt · p_src = p_dst`` (points of
 the previous camera mapped into the current one), i.e. ``Rt = T_cur_prev``, so ``T_wc_cur = T_wc_prev · Rt⁻¹``.
 A step that OpenCV reports as failed, or whose ``Rt`` is not a finite rigid transform, is replaced by the
-constant-velocity prediction (:func:`blurbench.geometry.extrapolate_pose` from the last two poses, scaled by the
-timestamps) and counted.
+constant-velocity prediction (:func:`blurbench.motion.predict_pose` from the last two poses and their timestamps)
+and counted.
 """
 
 from __future__ import annotations
@@ -19,8 +19,9 @@ import numpy as np
 
 from ..color import linear_to_srgb8
 from ..errors import BlurbenchError
-from ..geometry import invert_T, nearest_rotation
-from .tracking import predict_constant_velocity, frame_arrays
+from ..geometry import invert_T, nearest_rotation, rigid_problem
+from ..motion import predict_pose
+from .tracking import frame_arrays
 
 log = logging.getLogger(__name__)
 
@@ -33,13 +34,8 @@ def _opencv_frame(rgb_linear: np.ndarray, depth_m: np.ndarray) -> "cv2.OdometryF
 
 
 def _valid_rigid(Rt: Any) -> bool:
-    if Rt is None:
-        return False
-    Rt = np.asarray(Rt, dtype=np.float64)
-    if Rt.shape != (4, 4) or not np.all(np.isfinite(Rt)):
-        return False
-    R = Rt[:3, :3]
-    return bool(np.allclose(R.T @ R, np.eye(3), atol=1e-3) and np.linalg.det(R) > 0)
+    """OpenCV's ``Rt`` is a finite ``[4, 4]`` rigid transform (:func:`blurbench.geometry.rigid_problem`)."""
+    return Rt is not None and np.shape(Rt) == (4, 4) and rigid_problem(Rt) is None
 
 
 def opencv_rgbd_odometry(seq: Any, width: int = 320, height: int = 240, max_frames: int | None = None,
@@ -84,8 +80,8 @@ def opencv_rgbd_odometry(seq: Any, width: int = 320, height: int = 240, max_fram
             T[i] = T[i - 1] @ invert_T(Rt)
         else:
             failures += 1
-            T[i] = predict_constant_velocity(T[i - 2] if i >= 2 else None, T[i - 1], ts[i - 2] if i >= 2 else None, ts[i - 1],
-                               ts[i])
+            T[i] = predict_pose(T[i - 2] if i >= 2 else None, T[i - 1], ts[i - 2] if i >= 2 else None, ts[i - 1],
+                                ts[i])
         T[i, :3, :3] = nearest_rotation(T[i, :3, :3])  # keep the chained product exactly rigid
         prev = cur
     if failures:

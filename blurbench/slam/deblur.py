@@ -13,12 +13,13 @@ the mid-exposure camera and projected, ``π(K · T_c_mid_c_s · d(x, y) K⁻¹ [
 depth drops out and the field is exact; otherwise using the depth at the same pixel (not at the moved one) is a
 second-order approximation (depth gradient × displacement). Sub-instants follow the synthesis' midpoint rule
 ``u_s = (s + 0.5) / S`` in the exposure ``[0, 1]``; sub-poses are interpolated start → mid (identity) → end with
-SLERP on rotation and linear translation (:func:`subframe_poses`).
+SLERP on rotation and linear translation (both from the motion model, :func:`blurbench.motion.exposure_instants`
+and :func:`blurbench.motion.subframe_poses`).
 
 Pieces:
 
 - :func:`motion_blur_field` — the field from depth, intrinsics and the start/end poses of the exposure (the
-  tracker's velocity × exposure, see :func:`blurbench.slam.frontend.exposure_poses`);
+  tracker's velocity × exposure, see :func:`blurbench.motion.exposure_poses`);
 - :func:`blur_with_field` — the forward operator with ``torch.nn.functional.grid_sample`` (the reference);
   :class:`FieldBlurOperator` — the same operator as a sparse gather (``A``) with its exact adjoint as a scatter
   (``Aᵀ``), which Richardson–Lucy needs; tests check it against the reference and ``<Ax, y> = <x, Aᵀy>``;
@@ -50,42 +51,12 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import BlurbenchError, ConfigError, DataFormatError, DataMissingError
-from ..geometry import interpolate_pose, invert_T
+from ..geometry import check_rigid, invert_T
+from ..motion import exposure_instants, subframe_poses
+from .config import OnnxOptions, RichardsonLucyOptions, WienerOptions
 
 # ----------------------------------------------------------------------------------------------------------------
 # exposure sub-poses and the blur field
-
-
-def subframe_instants(n_samples: int) -> np.ndarray:
-    """Midpoint-rule instants ``u_s = (s + 0.5) / S`` in the exposure ``[0, 1]`` (0.5 = mid-exposure), ``[S]``."""
-    if int(n_samples) < 1:
-        raise ConfigError(f"n_samples must be ≥ 1, got {n_samples}")
-    return (np.arange(int(n_samples)) + 0.5) / int(n_samples)
-
-
-def subframe_poses(T_c_start_c_mid: np.ndarray, T_c_end_c_mid: np.ndarray, n_samples: int) -> np.ndarray:
-    """``[S, 4, 4]`` float64 poses ``T_c_s_c_mid`` of the sub-cameras at :func:`subframe_instants`.
-
-    ``T_c_start_c_mid`` / ``T_c_end_c_mid`` map points from the mid-exposure camera into the camera at exposure
-    start / end. The path runs start (u=0) → mid (u=0.5, identity) → end (u=1), each half interpolated with SLERP on
-    rotation and linear translation (:func:`blurbench.geometry.interpolate_pose`), so it passes exactly through the
-    mid-exposure pose even when the motion is not symmetric.
-    """
-    T0 = _check_pose(T_c_start_c_mid, "T_c_start_c_mid")
-    T1 = _check_pose(T_c_end_c_mid, "T_c_end_c_mid")
-    eye = np.eye(4)
-    out = np.empty((int(n_samples), 4, 4))
-    for s, u in enumerate(subframe_instants(n_samples)):
-        out[s] = eye if u == 0.5 else (interpolate_pose(T0, eye, 2 * u) if u < 0.5 else
-                                       interpolate_pose(eye, T1, 2 * u - 1))
-    return out
-
-
-def _check_pose(T: np.ndarray, name: str) -> np.ndarray:
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise ConfigError(f"{name} must be a finite 4x4 rigid transform, got shape {T.shape}")
-    return T
 
 
 def _fill_depth(depth_m: np.ndarray | torch.Tensor | None, shape_hw: tuple[int, int] | None,
@@ -151,8 +122,8 @@ def motion_blur_field(depth_m: np.ndarray | torch.Tensor | None, K: np.ndarray, 
     depend on depth, and the least-biased guess for translation).
     K: ``[3, 3]`` intrinsics in pixels of this image size. T_c_start_c_mid, T_c_end_c_mid: ``[4, 4]`` poses of the
     exposure start/end cameras relative to the mid-exposure camera (points mid → start/end), metres.
-    n_samples: sub-instants S (midpoint rule, :func:`subframe_instants`); None: :func:`auto_samples` of the longest
-    blur path in the image (start → mid → end), capped at ``max_samples``.
+    n_samples: sub-instants S (midpoint rule, :func:`blurbench.motion.exposure_instants`); None:
+    :func:`auto_samples` of the longest blur path in the image (start → mid → end), capped at ``max_samples``.
 
     ``field[s, y, x]`` is where pixel ``(x, y)`` of sub-camera ``s`` looks in the mid-exposure (latent sharp) image:
     ``π(K · T_c_mid_c_s · d(x, y) · K⁻¹ [x, y, 1]ᵀ)`` (see the module docstring). Points that would land behind
@@ -164,13 +135,13 @@ def motion_blur_field(depth_m: np.ndarray | torch.Tensor | None, K: np.ndarray, 
     d = _fill_depth(depth_m, shape_hw, fallback_depth_m)
     dev = torch.device(device)
     if n_samples is None:
-        ends = np.stack([invert_T(_check_pose(T_c_start_c_mid, "T_c_start_c_mid")),
-                         invert_T(_check_pose(T_c_end_c_mid, "T_c_end_c_mid"))])
+        ends = np.stack([invert_T(check_rigid(T_c_start_c_mid, "motion_blur_field: T_c_start_c_mid")),
+                         invert_T(check_rigid(T_c_end_c_mid, "motion_blur_field: T_c_end_c_mid"))])
         e = _project(d, Kd, ends, dev)
         grid = pixel_grid(*d.shape, device=dev)
         length = float(((e - grid[None]) ** 2).sum(-1).sqrt().sum(0).max())
         n_samples = auto_samples(length, max_samples)
-    T_c_s_c_mid = subframe_poses(T_c_start_c_mid, T_c_end_c_mid, n_samples)
+    T_c_s_c_mid = subframe_poses(T_c_start_c_mid, T_c_end_c_mid, n_samples, "midpoint")
     T_mid_s = np.stack([invert_T(T) for T in T_c_s_c_mid])  # [S, 4, 4] points sub-camera s -> mid
     return _project(d, Kd, T_mid_s, dev)
 
@@ -363,7 +334,7 @@ def line_kernel(length_px: float, angle_deg: float = 0.0, size: int | None = Non
     equally spaced points over a centred segment of ``length_px`` at ``angle_deg`` (0 = along +x, image y down),
     bilinearly splatted. Symmetric about its centre, so convolution and correlation with it agree."""
     n = int(n_samples or max(3, 2 * int(math.ceil(length_px)) + 1))
-    t = (np.arange(n) + 0.5) / n - 0.5
+    t = exposure_instants(n, "midpoint") - 0.5
     a = math.radians(angle_deg)
     disp = np.stack([t * length_px * math.cos(a), t * length_px * math.sin(a)], -1)
     return kernel_from_field(uniform_field(1, 1, disp), size=size)
@@ -444,10 +415,11 @@ def richardson_lucy_tv(blurry, operator: FieldBlurOperator, iterations: int = 30
 @dataclass
 class RichardsonLucyDeblurrer:
     """Non-blind RL-TV deconvolution with the per-pixel kernel of the field (:func:`richardson_lucy_tv`), in linear
-    light, on ``device``. Without a field: the image unchanged. ``iterations``, ``tv_weight``: see there."""
+    light, on ``device``. Without a field: the image unchanged. ``iterations``, ``tv_weight``: see
+    :class:`~blurbench.slam.config.RichardsonLucyOptions` (their defaults are those)."""
 
-    iterations: int = 30
-    tv_weight: float = 0.002
+    iterations: int = RichardsonLucyOptions.iterations
+    tv_weight: float = RichardsonLucyOptions.tv_weight
     device: str = "cpu"
     name: str = "richardson_lucy"
 
@@ -666,29 +638,47 @@ class OnnxDeblurrer:
 
 @dataclass(frozen=True)
 class DeblurrerSpec:
+    """A registered deblurrer. ``options``: the dataclass of its configurable options (field names are ``factory``
+    keywords, help in each field's metadata; :class:`blurbench.slam.config.FrontendConfig` has a section of that
+    type named after the deblurrer), or None when it takes none; ``takes_device``: ``factory`` also takes the torch
+    ``device`` (from ``frontend.device``)."""
+
     name: str
     factory: Callable[..., Any]
     description: str
     needs_field: bool
+    options: type | None = None
+    takes_device: bool = False
 
 
 DEBLURRERS: dict[str, DeblurrerSpec] = {}
 
 
-def register_deblurrer(name: str, factory: Callable[..., Any], description: str, needs_field: bool) -> None:
-    """Add a deblurrer: ``factory(**options)`` returns an object with ``deblur(rgb_linear, field, depth_m)``."""
+def register_deblurrer(name: str, factory: Callable[..., Any], description: str, needs_field: bool,
+                       options: type | None = None, takes_device: bool = False) -> None:
+    """Add a deblurrer: ``factory(**options)`` returns an object with ``deblur(rgb_linear, field, depth_m)``;
+    ``options``: the dataclass declaring its options (see :class:`DeblurrerSpec`)."""
     key = name.strip().lower()
     if key in DEBLURRERS:
         raise ValueError(f"deblurrer {key!r} registered twice")
-    DEBLURRERS[key] = DeblurrerSpec(key, factory, description, needs_field)
+    DEBLURRERS[key] = DeblurrerSpec(key, factory, description, needs_field, options, takes_device)
 
 
 register_deblurrer("richardson_lucy", RichardsonLucyDeblurrer,
-                   "Richardson–Lucy + total variation with the per-pixel motion kernel (default)", True)
-register_deblurrer("wiener", WienerDeblurrer, "regularised FFT Wiener for a spatially uniform kernel", True)
+                   "Richardson–Lucy + total variation with the per-pixel motion kernel (default)", True,
+                   options=RichardsonLucyOptions, takes_device=True)
+register_deblurrer("wiener", WienerDeblurrer, "regularised FFT Wiener for a spatially uniform kernel", True,
+                   options=WienerOptions, takes_device=True)
 register_deblurrer("onnx", OnnxDeblurrer, "a trained network through onnxruntime (NCHW float32 sRGB in [0, 1])",
-                   False)
+                   False, options=OnnxOptions)
 register_deblurrer("none", NoDeblurrer, "no deblurring (the image unchanged)", False)
+
+
+def deblurrer_takes_device(name: str) -> bool:
+    """Whether deblurrer ``name`` runs on a torch device (False for an unknown name: :func:`create_deblurrer` then
+    says what is known)."""
+    spec = DEBLURRERS.get(name.strip().lower())
+    return bool(spec and spec.takes_device)
 
 
 def create_deblurrer(name: str = "richardson_lucy", **options: Any) -> Deblurrer:

@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import DataFormatError, DataMissingError
+from ..errors import DataFormatError, DataMissingError, MissingDependencyError
 
 
 class OnnxDepthPrior:
@@ -26,8 +26,11 @@ class OnnxDepthPrior:
             raise DataMissingError(f"depth-prior model not found: {self.path}",
                                    hint="export a metric monocular depth network to ONNX (input NCHW float32 sRGB "
                                         "in [0, 1], output depth in metres) and pass its path with --depth-prior")
-        import onnxruntime as ort
-
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            raise MissingDependencyError("the depth prior runs its ONNX model with onnxruntime: "
+                                         "pip install 'blurbench[onnx]' (or onnxruntime)") from None
         try:
             self.session = ort.InferenceSession(str(self.path), providers=[provider or "CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types for corrupt files

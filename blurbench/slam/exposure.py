@@ -3,9 +3,10 @@
 A camera's exposure time is rarely known to SLAM (and on hand-held footage it changes with the light), yet it
 sets the length of every motion-blur kernel: the blur of a frame is the camera's velocity over the exposure,
 projected through depth. Given the frame's tracked pose and the velocity from the previous estimate, the one
-unknown is the exposure fraction ``f`` (exposure / frame interval): the exposure runs over
-``T_wc · exp(±f/2 · ξ)`` with ``ξ`` the body twist per frame interval
-(:func:`blurbench.slam.frontend.exposure_poses`, :func:`exposure_relative_poses`).
+unknown is the exposure fraction ``f`` (exposure / the camera's frame period): the exposure runs over
+``T_wc · exp(±f/2 · ξ)`` with ``ξ`` the body twist per frame period — the velocity from the real time between the
+processed frames times the frame period, whatever the stride (the motion model, :mod:`blurbench.motion`:
+:func:`~blurbench.motion.exposure_poses`, :func:`~blurbench.motion.exposure_relative_poses`).
 
 :func:`reblur_reference` blurs the (sharp) reference keyframe with that camera motion, in linear light, through the
 keyframe's depth (:func:`blurbench.slam.deblur.motion_blur_field`): what the keyframe would have looked like had it
@@ -26,17 +27,8 @@ from typing import Any
 import numpy as np
 
 from ..color import srgb8_to_linear
-from ..geometry import invert_T, se3_exp, se3_log
+from ..motion import exposure_instants, exposure_relative_poses
 from .deblur import blur_with_field, motion_blur_field
-
-
-def exposure_relative_poses(twist_per_frame: np.ndarray, fraction: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(T_c_start_c_mid, T_c_end_c_mid)`` for an exposure of ``fraction`` frame intervals centred on the frame, the
-    camera moving with the body twist ``twist_per_frame`` ``[6]`` (ρ, ω) per interval."""
-    xi = np.asarray(twist_per_frame, dtype=np.float64)
-    T_mid_start = se3_exp(-0.5 * fraction * xi)
-    T_mid_end = se3_exp(0.5 * fraction * xi)
-    return invert_T(T_mid_start), invert_T(T_mid_end)
 
 
 def reblur_reference(ref_rgb: np.ndarray, ref_depth: np.ndarray, K: np.ndarray, T_c_start_c_mid: np.ndarray,
@@ -74,7 +66,7 @@ def reblur_candidates(ref_rgb: np.ndarray, ref_depth: np.ndarray, K: np.ndarray,
     g = torch.stack([2 * field[..., 0] / max(W - 1, 1) - 1, 2 * field[..., 1] / max(H - 1, 1) - 1], -1)
     subs = F.grid_sample(x[None].expand(n, -1, -1, -1), g, mode="bilinear", padding_mode="border",
                          align_corners=True)  # [S, 3, H, W]
-    u = (np.arange(n) + 0.5) / n - 0.5  # instants on the longest path
+    u = exposure_instants(n, "midpoint") - 0.5  # the field's instants on the longest path
     out = []
     for f in fr:
         sel = np.abs(u) <= 0.5 * f / f_max + 1e-9
@@ -92,7 +84,9 @@ def track_blur_aware(ref, ref_image: np.ndarray, ref_depth: np.ndarray, cur, K: 
     ref: the reference's :class:`~blurbench.slam.tracking.TrackFrame` (of ``ref_image`` sRGB ``uint8 [H, W, 3]`` with
     ``ref_depth [H, W]`` m); cur: the blurry frame's TrackFrame; K: ``[3, 3]``; T_ref_cur: the plain alignment's
     pose and ``plain`` its :class:`~blurbench.slam.tracking.TrackResult`; twist_per_frame: ``[6]`` body twist (ρ, ω)
-    per frame interval (``log(T_prev⁻¹ T_cur)``); candidates: exposure fractions to try; cfg: the
+    per frame period (the velocity per second × the frame period, :func:`blurbench.motion.velocity`; not the motion
+    since the previous processed frame, which spans ``stride`` periods or more); candidates: exposure fractions of
+    the frame period to try; cfg: the
     :class:`~blurbench.slam.tracking.TrackingConfig` (the candidates run half its iterations, from a good start).
     Returns ``(T_ref_cur, result, fraction)``: ``fraction`` 0 when no re-blurred reference fits better than the
     sharp one.
@@ -113,7 +107,3 @@ def track_blur_aware(ref, ref_image: np.ndarray, ref_depth: np.ndarray, cur, K: 
             best_scale, best = sc, (r.T_ref_cur, r, float(f))
     return best
 
-
-def twist_between(T_wc_prev: np.ndarray, T_wc_cur: np.ndarray) -> np.ndarray:
-    """Body twist ``log(T_prev⁻¹ T_cur)`` ``[6]`` (ρ, ω): the camera's motion over one frame interval."""
-    return se3_log(invert_T(np.asarray(T_wc_prev, np.float64)) @ np.asarray(T_wc_cur, np.float64))

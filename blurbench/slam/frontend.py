@@ -1,9 +1,10 @@
 """The blur-aware front end (BRIEF §3, paper Sec. hybrid_bundle and Algorithm 1): score every frame with the blur
-detector of our study, route it to **sharp**, **deblurred** or **failed**, and give the poses that failed frames and
-blur kernels need (constant-velocity extrapolation, exposure start/end poses).
+detector of our study, route it to **sharp**, **deblurred** or **failed**, and deblur with the per-pixel kernel of the
+frame's exposure poses (the camera motion model, constant velocity and exposure poses, is :mod:`blurbench.motion`).
 
-Detector: a ``detector.json`` written by ``blurbench rank-metrics`` (schema ``blurbench.detector.v1``: ``metric``,
-``lower_better``, ``threshold`` in the metric's own units, ``blurry_when`` ``"below"``/``"above"``); by default the
+Detector: a ``detector.json`` written by ``blurbench rank-metrics`` (schema ``blurbench.detector.v1``, owned by
+:mod:`blurbench.metrics.detector`: ``metric``, ``lower_better``, ``threshold`` in the metric's own units,
+``blurry_when`` ``"below"``/``"above"``, calibration figures); by default the
 one committed in ``reports/study/detector.json`` (shipped as package data ``blurbench/data/detector_default.json``).
 All decisions are taken on the polarity-normalised **sharpness** (higher = sharper): ``sharpness = score`` for a
 higher-is-better metric, ``−score`` otherwise.
@@ -41,39 +42,29 @@ from __future__ import annotations
 import collections
 import dataclasses
 import difflib
-import json
 import math
 import time
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable, NamedTuple, Protocol
+from typing import Any, Callable, Protocol
 
 import cv2
 import numpy as np
 
 from ..color import linear_to_srgb8, srgb8_to_linear
 from ..errors import ConfigError, DataFormatError, DataMissingError
-from ..geometry import extrapolate_pose, interpolate_pose, invert_T
-from .deblur import Deblurrer, create_deblurrer, motion_blur_field
-from .exposure import exposure_relative_poses, twist_between
+from ..motion import ExposurePoses
+from .config import (ARNIQA_BLURRY_THRESHOLD, ARNIQA_FAIL_SCORE, BLUR_HANDLING,  # noqa: F401 (re-exported)
+                     DEFAULT_FAIL_FRACTION, MAX_LAPLACIAN_RATIO, SUCCESS_TESTS, FrontendConfig)
+from .deblur import Deblurrer, motion_blur_field
 
 DETECTOR_SCHEMA = "blurbench.detector.v1"
-ARNIQA_BLURRY_THRESHOLD = 0.81
-"""The authors' "blurry" level on the ARNIQA-CSIQ scale (BRIEF §3)."""
-ARNIQA_FAIL_SCORE = 0.45
-"""The authors' "severely blurry" level of the deblurring failure test, ARNIQA-CSIQ scale."""
-DEFAULT_FAIL_FRACTION = ARNIQA_FAIL_SCORE / ARNIQA_BLURRY_THRESHOLD
-"""0.45 / 0.81: the severe level as a fraction of the blurry threshold, carried over to other detectors."""
-MAX_LAPLACIAN_RATIO = 0.99
-"""Deblurring failed when ``Var(∇²I_in) / Var(∇²I_deblurred)`` is above this (and the frame is severely
-blurry)."""
-LAPLACIAN_KERNEL = np.array([[0.0, 1.0, 0.0], [1.0, -4.0, 1.0], [0.0, 1.0, 0.0]])
+"""``blurbench.metrics.detector.SCHEMA``, the format of ``detector.json`` (spelled out here so that importing the
+front end does not import the metric panel; a test keeps the two equal)."""
 FRAME_CLASSES = ("sharp", "deblurred", "failed")
 PENDING = "blurry"
 """The class of a frame :meth:`Router.classify` found blurry, before :meth:`Router.restore` decides."""
-SUCCESS_TESTS = ("robust", "paper")
-BLUR_HANDLING = ("detector", "off", "all")
 
 _REPO_DETECTOR = Path(__file__).resolve().parents[2] / "reports" / "study" / "detector.json"
 _PACKAGE_DETECTOR = "detector_default.json"
@@ -122,39 +113,33 @@ class Detector:
 
     # -- construction
     @classmethod
-    def from_dict(cls, d: dict[str, Any], source: str | Path | None = None, device: str = "cpu") -> "Detector":
-        where = source or "<detector>"
-        expected = ('{"schema": "blurbench.detector.v1", "metric": NAME, "lower_better": BOOL, "threshold": NUMBER, '
-                    '"blurry_when": "below"|"above", ...}')
-        if not isinstance(d, dict):
-            raise DataFormatError(where, "a detector must be a JSON object", expected=expected)
-        if d.get("schema") != DETECTOR_SCHEMA:
-            raise DataFormatError(where, f"schema is {d.get('schema')!r}, not {DETECTOR_SCHEMA!r}", expected=expected)
-        for key, kind in (("metric", str), ("lower_better", bool), ("threshold", (int, float))):
-            if key not in d or not isinstance(d[key], kind) or (key == "threshold" and isinstance(d[key], bool)):
-                raise DataFormatError(where, f"missing or invalid {key!r}", expected=expected)
-        if d.get("blurry_when", "below") not in ("below", "above"):
-            raise DataFormatError(where, f"blurry_when is {d.get('blurry_when')!r}", expected=expected)
+    def from_file(cls, spec: "DetectorFile", source: str | Path | None = None, device: str = "cpu") -> "Detector":
+        """The detector of a validated :class:`~blurbench.metrics.detector.DetectorFile` (``source``: its file)."""
         try:
-            return cls(d["metric"], d["lower_better"], float(d["threshold"]), d.get("blurry_when"), source,
-                       info=d, device=device)
+            return cls(spec.metric, spec.lower_better, spec.threshold, spec.blurry_when, source,
+                       info=spec.to_dict(), device=device)
         except ConfigError as e:
-            raise DataFormatError(where, str(e).removeprefix(f"{source}: "), expected=expected) from None
+            from ..metrics.detector import EXPECTED
+
+            raise DataFormatError(source or "<detector>", str(e).removeprefix(f"{source}: "),
+                                  expected=EXPECTED) from None
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], source: str | Path | None = None, device: str = "cpu") -> "Detector":
+        """The detector of a parsed ``detector.json`` (validated by :mod:`blurbench.metrics.detector`)."""
+        from ..metrics.detector import DetectorFile
+
+        return cls.from_file(DetectorFile.from_dict(d, source=source), source, device=device)
 
     @classmethod
     def from_json(cls, path: str | Path, device: str = "cpu") -> "Detector":
-        """Load ``detector.json`` (from ``blurbench rank-metrics``); clear errors for a missing or malformed file, an
-        unknown metric, or one that cannot run here (e.g. pyiqa weights missing: which file, where)."""
+        """Load ``detector.json`` (from ``blurbench rank-metrics``; format :mod:`blurbench.metrics.detector`); clear
+        errors for a missing or malformed file, an unknown metric, or one that cannot run here (e.g. pyiqa weights
+        missing: which file, where)."""
+        from ..metrics.detector import DetectorFile
+
         p = Path(path).expanduser()
-        if not p.is_file():
-            raise DataMissingError(f"detector file not found: {p}",
-                                   hint="run `blurbench rank-metrics PAIRS --out DIR` to make DIR/detector.json, or "
-                                        "leave --detector unset for the committed default")
-        try:
-            d = json.loads(p.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise DataFormatError(p, f"cannot read the detector ({e})", expected="a JSON object") from None
-        return cls.from_dict(d, source=p, device=device)
+        return cls.from_file(DetectorFile.load(p), source=p, device=device)
 
     @classmethod
     def default(cls, device: str = "cpu") -> "Detector":
@@ -319,28 +304,24 @@ def _grey_srgb(img: np.ndarray) -> np.ndarray:
     return a
 
 
-def laplacian_variance(img: np.ndarray) -> float:
-    """``Var(∇²I)`` of the grey image (luma of the sRGB-encoded values in [0, 1], MATLAB ``rgb2gray`` weights), with
-    the 5-point kernel ``[[0,1,0],[1,−4,1],[0,1,0]]`` and reflected borders (OpenCV's ``Laplacian(ksize=1)``).
-    ``img``: ``uint8`` sRGB or float sRGB in [0, 1], ``[H, W, 3]`` or ``[H, W]``."""
-    g = _grey_srgb(img)
-    lap = cv2.filter2D(g, cv2.CV_64F, LAPLACIAN_KERNEL, borderType=cv2.BORDER_REFLECT_101)
-    return float(lap.var())
-
-
 def laplacian_ratio(img_in: np.ndarray, img_deblurred: np.ndarray, sigma_px: float = 0.0) -> float:
     """``Var(∇²I_in) / Var(∇²I_deblurred)`` (BRIEF §3): below 1 when deblurring sharpened the image. Two flat
-    images give 1; a flat output of a textured input gives ``inf``.
+    images give 1; a flat output of a textured input gives ``inf``. ``Var(∇²I)`` is the registered ``lapv`` operator
+    (:func:`blurbench.metrics.focus.laplacian_variance`) over the whole image with mirrored borders
+    (``border="reflect101"``), which is the authors' ``cv2.Laplacian(grey, CV_64F).var()``; grey: the luma of the
+    sRGB values in [0, 1] (MATLAB ``rgb2gray`` weights), as the metric panel prepares it.
 
     ``sigma_px > 0``: both images are first smoothed by a Gaussian of that standard deviation (pixels), so the ratio
     compares the Laplacian of Gaussian, the edges at and above that scale: pixel noise, which a deblurrer amplifies
     most, no longer counts as sharpening (the LoG of white noise has ~1/200 of the 5-point Laplacian's variance at
     σ = 1 px, an edge keeps most of its response)."""
+    from ..metrics.focus import laplacian_variance  # the registered lapv operator (imported on first use)
+
     a_img, b_img = _grey_srgb(img_in), _grey_srgb(img_deblurred)
     if sigma_px > 0:
         a_img = cv2.GaussianBlur(a_img, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT_101)
         b_img = cv2.GaussianBlur(b_img, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT_101)
-    a, b = laplacian_variance(a_img), laplacian_variance(b_img)
+    a, b = laplacian_variance(a_img, border="reflect101"), laplacian_variance(b_img, border="reflect101")
     if b == 0:
         return 1.0 if a == 0 else math.inf
     return a / b
@@ -357,82 +338,6 @@ def deblur_failed(laplacian_ratio_value: float, sharpness: float | None, fail_sh
 
 # ----------------------------------------------------------------------------------------------------------------
 # router
-
-
-def _f(default, help: str):
-    return field(default=default, metadata={"help": help})
-
-
-@dataclass
-class FrontendConfig:
-    """The front end's options (every field: unit and default in its help text)."""
-
-    blur_handling: str = _f("detector", "detector (score, route sharp/deblurred/failed) | off (every frame sharp) | "
-                                        "all (no detector: every frame deblurred)")
-    threshold_policy: str = _f("fixed", "blurry threshold: fixed (the detector's calibrated one, as the paper) | "
-                                        "relative (a fraction of the recent frames' sharpness)")
-    relative_ratio: float = _f(0.8, "relative policy: blurry below this fraction of the running statistic")
-    relative_window: int = _f(30, "relative policy: frames in the running statistic")
-    relative_percentile: float = _f(90.0, "relative policy: percentile of the window taken as the sharp level")
-    relative_warmup: int = _f(5, "relative policy: frames before it replaces the fixed threshold")
-    fail_fraction: float = _f(DEFAULT_FAIL_FRACTION, "failure test: 'severely blurry' level as a fraction of the "
-                                                     "blurry threshold (authors: 0.45/0.81 on ARNIQA)")
-    fail_score: float | None = _f(None, "failure test: 'severely blurry' level in the detector's own units "
-                                        "(overrides fail_fraction)")
-    max_laplacian_ratio: float = _f(MAX_LAPLACIAN_RATIO, "failure test: deblurring failed above this "
-                                                         "Var(∇²I_in)/Var(∇²I_deblurred)")
-    success_test: str = _f("robust", "deblurring success test: robust (the Laplacian ratio of both images smoothed "
-                                     "by a Gaussian of success_sigma_px, failed above robust_max_ratio: amplified "
-                                     "pixel noise does not pass for sharpening) | paper (the authors' ratio on the raw "
-                                     "images, failed above max_laplacian_ratio); both also need the frame severely "
-                                     "blurry")
-    success_sigma_px: float = _f(2.0, "success_test=robust: Gaussian σ in pixels before the Laplacian")
-    robust_max_ratio: float = _f(0.9, "success_test=robust: deblurring failed above this ratio (it must raise the "
-                                      "edge energy at the σ scale by at least 1/0.9 ≈ 11 %)")
-    deblurrer: str = _f("richardson_lucy", "richardson_lucy | wiener | onnx | none")
-    deblur_iterations: int = _f(30, "richardson_lucy: iterations (fixed count)")
-    tv_weight: float = _f(0.002, "richardson_lucy: total-variation weight λ (0 = plain RL)")
-    deblur_model: str | None = _f(None, "onnx: model path or name in <weights>/deblur")
-    blur_samples: int | None = _f(None, "sub-instants S of the per-pixel blur field over the exposure (unset: about "
-                                        "one per pixel of the longest blur path, 3 to max_blur_samples)")
-    max_blur_samples: int = _f(25, "cap on the automatic number of blur sub-instants")
-    exposure_fraction: float = _f(0.5, "exposure time as a fraction of the frame interval (for the blur kernel)")
-    device: str = _f("cpu", "torch device for deblurring (cpu, cuda, ...)")
-
-    def __post_init__(self):
-        if self.blur_handling not in BLUR_HANDLING:
-            raise ConfigError(f"blur_handling must be one of {', '.join(BLUR_HANDLING)}, not {self.blur_handling!r}")
-        if not 0 < self.fail_fraction <= 1:
-            raise ConfigError(f"fail_fraction must be in (0, 1], got {self.fail_fraction}")
-        if self.success_test not in SUCCESS_TESTS:
-            raise ConfigError(f"success_test must be one of {', '.join(SUCCESS_TESTS)}, not {self.success_test!r}")
-        if not self.success_sigma_px > 0:
-            raise ConfigError(f"success_sigma_px must be > 0, got {self.success_sigma_px}")
-        if not 0 < self.robust_max_ratio <= 1:
-            raise ConfigError(f"robust_max_ratio must lie in (0, 1], got {self.robust_max_ratio}")
-        if self.blur_samples is not None and self.blur_samples < 1:
-            raise ConfigError(f"blur_samples must be ≥ 1, got {self.blur_samples}")
-        if not 0 <= self.exposure_fraction <= 1:
-            raise ConfigError(f"exposure_fraction must be in [0, 1], got {self.exposure_fraction}")
-
-    def make_policy(self) -> ThresholdPolicy:
-        if self.threshold_policy.strip().lower() == "relative":
-            return create_threshold_policy("relative", ratio=self.relative_ratio, window=self.relative_window,
-                                           percentile=self.relative_percentile, warmup=self.relative_warmup)
-        return create_threshold_policy(self.threshold_policy)
-
-    def make_deblurrer(self) -> Deblurrer:
-        name = self.deblurrer.strip().lower()
-        if name == "richardson_lucy":
-            return create_deblurrer(name, iterations=self.deblur_iterations, tv_weight=self.tv_weight,
-                                    device=self.device)
-        if name == "wiener":
-            return create_deblurrer(name, device=self.device)
-        if name == "onnx":
-            if not self.deblur_model:
-                raise ConfigError("deblurrer onnx needs deblur_model (a .onnx path or a name in <weights>/deblur)")
-            return create_deblurrer(name, path=self.deblur_model)
-        return create_deblurrer(name)
 
 
 @dataclass
@@ -460,24 +365,15 @@ class RouteDecision:
 
     @property
     def tracked(self) -> bool:
-        """Failed frames are not tracked (pose by :func:`constant_velocity_pose`)."""
+        """Failed frames are not tracked (pose by :func:`blurbench.motion.predict_pose`, the paper's rule)."""
         return self.frame_class != "failed"
-
-    def tracking_image(self, rgb: np.ndarray) -> np.ndarray:
-        """The image to track on: the deblurred one when there is one, else ``rgb``."""
-        return self.deblurred if self.deblurred is not None else rgb
-
-    def row(self) -> dict[str, Any]:
-        """A flat record for ``frames.csv``."""
-        return {"class": self.frame_class, "score": self.score, "sharpness": self.sharpness,
-                "threshold": self.threshold, "laplacian_ratio": self.laplacian_ratio,
-                **{f"time_{k}_s": v for k, v in self.timings.items()}}
 
 
 class Router:
     """Scores, routes and deblurs frames (BRIEF §3). Stateful only through the threshold policy's history.
 
-    detector: default :meth:`Detector.default` (not loaded for ``blur_handling="off"``/``"all"``); deblurrer:
+    detector: default ``config.detector`` (a ``detector.json``), else :meth:`Detector.default` (not loaded for
+    ``blur_handling="off"``/``"all"``); deblurrer:
     default from ``config``; policy: default from ``config``; mode: overrides ``config.blur_handling``.
     :meth:`state_dict` / :meth:`load_state_dict` carry the threshold history through a checkpoint.
     """
@@ -488,7 +384,9 @@ class Router:
         if mode is not None:  # shorthand for config.blur_handling
             self.config = dataclasses.replace(self.config, blur_handling=mode)
         mode = self.config.blur_handling
-        self.detector = detector if detector is not None or mode != "detector" else Detector.default()
+        if detector is None and mode == "detector":
+            detector = Detector.from_json(self.config.detector) if self.config.detector else Detector.default()
+        self.detector = detector
         self.deblurrer = deblurrer if deblurrer is not None or mode == "off" else self.config.make_deblurrer()
         self.policy = policy or self.config.make_policy()
 
@@ -508,7 +406,7 @@ class Router:
             fallback = 2.0  # no depth at all: a 2 m plane (exact for rotation, which dominates hand-held blur)
         return motion_blur_field(depth_m, K, exposure.T_c_start_c_mid, exposure.T_c_end_c_mid,
                                  self.config.blur_samples, fallback_depth_m=fallback, shape_hw=shape_hw,
-                                 device=self.config.device, max_samples=self.config.max_blur_samples)
+                                 device=self.config.device or "cpu", max_samples=self.config.max_blur_samples)
 
     def route(self, rgb: np.ndarray, field=None, depth_m: np.ndarray | None = None, *, K: np.ndarray | None = None,
               exposure: "ExposurePoses | None" = None, first: bool = False) -> RouteDecision:
@@ -518,10 +416,10 @@ class Router:
         (:func:`blurbench.slam.deblur.motion_blur_field`), or a zero-argument callable returning it (called only when
         the frame is deblurred), or None; depth_m: ``[H, W]`` float32 metres (0 = invalid) at the frame's
         mid-exposure pose; K and exposure: instead of ``field``, the ``[3, 3]`` intrinsics of this image size and the
-        exposure's poses (:func:`exposure_poses`, from the tracker's velocity), from which the field is built when
-        needed. first: the first frame of a run (no motion estimate: no field; never ``failed``, since there is no
-        earlier pose to extrapolate from: it anchors the trajectory). A frame the detector's metric is undefined on
-        (a constant image) is ``failed`` with no score: there is nothing to deblur or track on."""
+        exposure's poses (:func:`blurbench.motion.exposure_poses`, from the tracker's velocity), from which the field
+        is built when needed. first: the first frame of a run (no motion estimate: no field; never ``failed``, since
+        there is no earlier pose to extrapolate from: it anchors the trajectory). A frame the detector's metric is
+        undefined on (a constant image) is ``failed`` with no score: there is nothing to deblur or track on."""
         dec = self.classify(rgb)
         if dec.frame_class != PENDING:
             return dec
@@ -605,76 +503,3 @@ class Router:
             hist.clear()
             hist.extend(float(v) for v in state.get("history", []))
 
-
-def route(rgb: np.ndarray, router: Router | None = None, **kwargs: Any) -> RouteDecision:
-    """One-shot routing with a fresh default :class:`Router` (no history: the fixed threshold), or ``router``."""
-    return (router or Router()).route(rgb, **kwargs)
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# motion models
-
-
-def constant_velocity_pose(T_wc_prev2: np.ndarray, T_wc_prev1: np.ndarray, steps: float = 1.0) -> np.ndarray:
-    """Constant-velocity prediction of the next camera-to-world pose (BRIEF §3, paper Algorithm 1).
-
-    With ``T1 = T_wc_prev1``, ``T0 = T_wc_prev2`` the prediction is the constant body-frame twist continued,
-    ``T1 · exp(steps · log(T0⁻¹ T1))``; for ``steps = 1`` that is ``T1 · T0⁻¹ · T1``, which reads the same as
-    the world-frame velocity ``(T1 T0⁻¹) · T1``: screw motion (rotation along the SO(3) geodesic, as SLERP,
-    translation coupled). Algorithm 1 typesets ``T_{t−1} · (T_{t−1} · T_{t−2}⁻¹)``; that product depends on
-    where the world origin is and is not the constant-velocity model for ``T_wc`` poses in general, so the
-    invariant form is used.
-    ``steps``: frame intervals to predict ahead, ``(t − t₁)/(t₁ − t₀)`` for uneven timestamps.
-    """
-    return extrapolate_pose(np.asarray(T_wc_prev2, np.float64), np.asarray(T_wc_prev1, np.float64), 1.0 + steps)
-
-
-class ExposurePoses(NamedTuple):
-    """The exposure of one frame: ``T_wc_start``, ``T_wc_mid``, ``T_wc_end`` (camera-to-world ``[4, 4]``) and the
-    relative poses the blur field takes, ``T_c_start_c_mid = T_wc_start⁻¹ T_wc_mid`` and ``T_c_end_c_mid``."""
-
-    T_wc_start: np.ndarray
-    T_wc_mid: np.ndarray
-    T_wc_end: np.ndarray
-    T_c_start_c_mid: np.ndarray
-    T_c_end_c_mid: np.ndarray
-
-    def subframe_poses(self, n: int) -> np.ndarray:
-        """``[n, 4, 4]`` camera-to-world poses of ``n`` virtual sub-frames, ``u = linspace(0, 1, n)`` from start to
-        end, SLERP on rotation and linear translation (BRIEF §4, failed frames)."""
-        if n < 1:
-            raise ConfigError(f"need at least 1 sub-frame, got {n}")
-        u = np.linspace(0.0, 1.0, int(n)) if n > 1 else np.array([0.5])
-        out = interpolate_pose(self.T_wc_start, self.T_wc_end, u)
-        return out.reshape(-1, 4, 4)
-
-
-def exposure_poses(T_wc_mid: np.ndarray, T_wc_prev: np.ndarray, exposure_fraction: float = 0.5,
-                   frame_interval: float = 1.0, T_wc_next: np.ndarray | None = None,
-                   next_interval: float = 1.0) -> ExposurePoses:
-    """Exposure start/end poses around a frame from the estimated velocity.
-
-    T_wc_mid: the frame's (mid-exposure) pose; T_wc_prev: the previous estimated pose, ``frame_interval`` frame
-    intervals earlier (1 = the previous frame). The body-frame twist per frame interval ``ξ = log(T_prev⁻¹ T_mid) /
-    frame_interval`` is taken as constant over the exposure, which lasts ``exposure_fraction`` of a frame interval
-    (as ``SynthConfig.exposure``) and is centred on the frame: ``T_start = T_mid · exp(−f/2 · ξ)``, ``T_end =
-    T_mid · exp(+f/2 · ξ)``. With ``T_wc_next`` (``next_interval`` intervals later; available when the front end
-    runs one frame behind) the twist is the central difference ``(log(T_prev⁻¹ T_mid) + log(T_mid⁻¹ T_next)) /
-    (frame_interval + next_interval)``, which follows a turning camera better than the backward one.
-    """
-    f = float(exposure_fraction)
-    if not (0 <= f and math.isfinite(f)):
-        raise ConfigError(f"exposure_fraction must be ≥ 0, got {exposure_fraction}")
-    if not frame_interval > 0:
-        raise ConfigError(f"frame_interval must be > 0, got {frame_interval}")
-    Tm = np.asarray(T_wc_mid, np.float64)
-    xi = twist_between(T_wc_prev, Tm)
-    if T_wc_next is None:
-        xi = xi / float(frame_interval)
-    else:
-        if not next_interval > 0:
-            raise ConfigError(f"next_interval must be > 0, got {next_interval}")
-        xi = (xi + twist_between(Tm, T_wc_next)) / (float(frame_interval) + float(next_interval))
-    T_c_start_c_mid, T_c_end_c_mid = exposure_relative_poses(xi, f)
-    return ExposurePoses(Tm @ invert_T(T_c_start_c_mid), Tm.copy(), Tm @ invert_T(T_c_end_c_mid), T_c_start_c_mid,
-                         T_c_end_c_mid)

@@ -17,7 +17,6 @@ f_dc_0..2 f_rest_0..44 opacity scale_0..2 rot_0..3`` (binary little-endian float
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -31,27 +30,7 @@ SH_C0 = 0.28209479177387814
 PARAM_NAMES = ("means", "quats", "log_scales", "opacity_logits", "colors")
 
 
-@dataclass
-class GrowthConfig:
-    """How new Gaussians are seeded from an RGB-D frame."""
-
-    stride: int = 2
-    """Seed one Gaussian per ``stride x stride`` pixel block (at the mapping resolution). 2 by default: on the views
-    the map was not trained on (held-out frames of the kitchen suite, ``blurbench bench slam``) it renders at least
-    as well as a Gaussian per pixel and maps twice as fast; stride 1 fits the training views themselves closer
-    (one sharp 320x240 demo view: 34.8 dB in 100 iterations against 28.1 dB from stride 2)."""
-    init_opacity: float = 0.7
-    """Initial opacity of a new Gaussian (sigmoid of its logit)."""
-    scale_factor: float = 0.6
-    """Initial isotropic scale = ``scale_factor · stride · depth / f`` (m), a fraction of the seeding block's
-    footprint (on one sharp demo view, 100 iterations from stride 1: 37.6 dB with 0.6 against 34.8 dB with 1.0,
-    and 20 % less time per iteration: less overlap per pixel)."""
-    alpha_below: float = 0.6
-    """Seed only where the map's rendered alpha is below this (holes) ... (demo, 90 frames: 0.6 gives 261k
-    Gaussians, 0.52 frames/s, 27.98 dB; 0.95 gives 332k, 0.40 frames/s, 28.23 dB)"""
-    depth_error_m: float = 0.05
-    """... or where the observed depth is closer than the rendered one by more than this plus 2 % of the depth
-    (something new in front of the map)."""
+from .config import GrowthConfig  # noqa: E402,F401  (defined there without torch, re-exported)
 
 
 class GaussianMap:

@@ -50,7 +50,7 @@ invalid (any size: keypoints are scaled to it; it must cover the same field of v
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -69,71 +69,7 @@ except Exception as e:  # pragma: no cover - depends on the environment
     pycolmap = None
     _PYCOLMAP_ERROR = f"{type(e).__name__}: {e}"
 
-BACKENDS = ("auto", "pycolmap", "opencv")
-
-
-def _f(default, help: str):
-    return field(default=default, metadata={"help": help})
-
-
-@dataclass
-class LoopConfig:
-    """Options of loop detection and verification (unit and default in each help text)."""
-
-    min_time_gap_s: float = _f(10.0, "a candidate must be at least this many seconds away from the query in time")
-    min_keyframe_gap: int = _f(0, "... and at least this many keyframes away in insertion order (0: no rule)")
-    max_candidates: int = _f(5, "candidates returned by candidates() (best first) and verified by detect()")
-    min_score: float = _f(0.0, "candidates need a bag-of-words similarity (DBoW2 L1 score, 0..1) above this")
-    orb_features: int = _f(2000, "ORB features per keyframe")
-    orb_scale_factor: float = _f(1.2, "ORB pyramid scale step")
-    orb_levels: int = _f(8, "ORB pyramid levels")
-    orb_fast_threshold: int = _f(12, "FAST corner threshold (grey levels); lower finds corners on blurrier images")
-    vocabulary_size: int = _f(512, "words of the online binary vocabulary")
-    vocabulary_iterations: int = _f(10, "k-majority iterations per vocabulary build")
-    vocabulary_sample: int = _f(20000, "descriptors sampled (at most) to build the vocabulary")
-    vocabulary_regrowth: float = _f(2.0, "rebuild the vocabulary when the descriptor count has grown by this factor")
-    ratio: float = _f(0.8, "Lowe's ratio test: best Hamming distance < ratio × second best (both directions)")
-    cross_check: bool = _f(True, "keep only mutual best matches")
-    max_hamming: int = _f(80, "matches with a larger Hamming distance (bits of 256) are dropped")
-    depth_min_m: float = _f(0.1, "lift keypoints with depth in [depth_min_m, depth_max_m] only (metres)")
-    depth_max_m: float = _f(10.0, "see depth_min_m")
-    depth_edge_window: int = _f(5, "depth-discontinuity test window (depth pixels, odd; 0 or 1: off)")
-    depth_edge_rel: float = _f(0.1, "drop a keypoint when the depth in its window spans more than this fraction "
-                                     "of its depth")
-    ransac_max_error_px: float = _f(4.0, "RANSAC inlier threshold on the reprojection error (pixels)")
-    ransac_confidence: float = _f(0.9999, "RANSAC confidence")
-    min_matches: int = _f(20, "fewer descriptor matches (with valid depth) than this: rejected before RANSAC")
-    min_inliers: int = _f(20, "accept a loop with at least this many inliers ...")
-    min_inlier_ratio: float = _f(0.5, "... and at least this inlier fraction of the lifted matches")
-    sigma_px_floor: float = _f(1.0, "information: smallest reprojection noise assumed (pixels)")
-    sigma_t_floor_m: float = _f(0.02, "information: model-error floor on the translation std (metres)")
-    sigma_r_floor_rad: float = _f(0.02, "information: model-error floor on the rotation std (radians)")
-    backend: str = _f("auto", "absolute pose: auto (pycolmap when importable, else OpenCV) | pycolmap | opencv")
-    seed: int = _f(0, "random seed (vocabulary sampling, RANSAC)")
-
-    def __post_init__(self) -> None:
-        if self.backend not in BACKENDS:
-            raise ConfigError(f"LoopConfig.backend: {self.backend!r} is not one of {BACKENDS}")
-        if self.backend == "pycolmap" and pycolmap is None:
-            raise ConfigError(f"LoopConfig.backend='pycolmap' but pycolmap cannot be imported ({_PYCOLMAP_ERROR}); "
-                              "install pycolmap or use backend='auto' / 'opencv'")
-        checks = [("min_time_gap_s", self.min_time_gap_s >= 0), ("min_keyframe_gap", self.min_keyframe_gap >= 0),
-                  ("max_candidates", self.max_candidates >= 1), ("orb_features", self.orb_features >= 10),
-                  ("orb_levels", self.orb_levels >= 1), ("orb_scale_factor", self.orb_scale_factor > 1.0),
-                  ("vocabulary_size", self.vocabulary_size >= 2),
-                  ("vocabulary_iterations", self.vocabulary_iterations >= 1),
-                  ("vocabulary_regrowth", self.vocabulary_regrowth > 1.0), ("ratio", 0 < self.ratio <= 1),
-                  ("depth_min_m", 0 <= self.depth_min_m < self.depth_max_m),
-                  ("depth_edge_window", self.depth_edge_window >= 0), ("depth_edge_rel", self.depth_edge_rel > 0),
-                  ("ransac_max_error_px", self.ransac_max_error_px > 0),
-                  ("ransac_confidence", 0 < self.ransac_confidence < 1), ("min_matches", self.min_matches >= 4),
-                  ("min_inliers", self.min_inliers >= 4), ("min_inlier_ratio", 0 <= self.min_inlier_ratio <= 1),
-                  ("sigma_px_floor", self.sigma_px_floor > 0), ("sigma_t_floor_m", self.sigma_t_floor_m >= 0),
-                  ("sigma_r_floor_rad", self.sigma_r_floor_rad >= 0)]
-        bad = [name for name, ok in checks if not ok]
-        if bad:
-            raise ConfigError(f"LoopConfig: invalid value for {', '.join(bad)} "
-                              f"({', '.join(f'{b}={getattr(self, b)!r}' for b in bad)})")
+from .config import LOOP_BACKENDS as BACKENDS, LoopConfig  # noqa: E402,F401  (defined there without OpenCV)
 
 
 @dataclass

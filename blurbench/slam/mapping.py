@@ -13,7 +13,8 @@ the scale regulariser penalises elongated Gaussians: ``mean(max(0, s_max/s_min �
 **Frame models.** How the map predicts a keyframe's image is the frame's :class:`FrameModel`: a sharp frame is one
 render (:class:`SharpFrameModel`); a frame whose blur is modelled (failed frames, BRIEF §3 / Algorithm 1) is the
 linear-light average of ``N_sub`` virtual sub-frames rendered along the exposure from its start to its end pose
-(:class:`SubframeModel`, ``u = linspace(0, 1, N)``, SLERP + lerp). A learned per-pixel blur model (the Blur Proposal
+(:class:`SubframeModel`: the motion model's ``"endpoints"`` instants ``u = linspace(0, 1, N)`` on the path start →
+mid → end, SLERP + lerp, :func:`blurbench.motion.subframe_poses`). A learned per-pixel blur model (the Blur Proposal
 Network) plugs in as another :class:`FrameModel` without touching the mapper.
 
 Densification follows 3D Gaussian Splatting: screen-space positional gradients are accumulated per Gaussian;
@@ -32,67 +33,15 @@ import numpy as np
 import torch
 
 from ..color import srgb_to_linear_torch, linear_to_srgb_torch
-from ..evaluation.images import ssim_torch
-from ..geometry import interpolate_pose, invert_T
+from ..ssim import ssim_torch
+from ..geometry import invert_T
+from ..motion import subframe_poses
 from ..raster import rasterize
 from ..raster.reference import se3_exp_torch
 from .gaussians import GaussianMap
 
 
-@dataclass
-class MappingConfig:
-    """Optimisation settings (learning rates are Adam step sizes in the parameter's units)."""
-
-    iterations: int = 30
-    """Iterations per new keyframe (the most, with ``iterations_per_frame``)."""
-    iterations_per_frame: int = 0
-    """When > 0: a new keyframe gets this many iterations per frame since the previous keyframe, between
-    ``iterations_min`` and ``iterations`` (0: always ``iterations``)."""
-    iterations_min: int = 5
-    """The fewest iterations a keyframe gets with ``iterations_per_frame``."""
-    window: int = 10
-    """Keyframes in the sliding window (the newest ones)."""
-    lambda_rgb: float = 0.8
-    lambda_depth: float = 0.2
-    ssim_weight: float = 0.2
-    """Colour loss (1 − ssim_weight)·L1 + ssim_weight·(1 − SSIM)."""
-    lambda_scale: float = 10.0
-    """Weight of the elongation regulariser."""
-    max_anisotropy: float = 10.0
-    """``r_max``: largest axis ratio that costs nothing."""
-    w_sharp: float = 2.0
-    w_deblur: float = 1.0
-    w_fail: float = 0.1
-    lr_means: float = 2e-4
-    lr_quats: float = 1e-3
-    lr_log_scales: float = 5e-3
-    lr_opacity: float = 5e-2
-    lr_colors: float = 5e-3
-    lr_exposure: float = 1e-2
-    lr_pose: float = 5e-4
-    """Keyframe pose refinement (local bundle adjustment through the map): Adam step on the se(3) increment."""
-    optimize_poses: bool = False
-    """Refine keyframe poses through the map (``lr_pose``). Off by default, measured side by side at 320×240:
-    on the demo (90 frames, mixed blur, exact depth) it raised the ATE from 0.016 to 0.10 cm and lowered the
-    keyframe PSNR from 29.6 to 28.0 dB (a map still converging pulls the poses towards its own errors); on
-    7-Scenes redkitchen (500 real frames) it lowered the ATE only from 4.52 to 4.43 cm."""
-    densify_every: int = 20
-    """Densify/prune every this many iterations (0: never)."""
-    densify_fraction: float = 0.01
-    """At each densification, the Gaussians with the largest mean screen-space positional gradient — this fraction
-    of those seen since the last one — are cloned (small) or split (large). A fraction rather than an absolute
-    gradient threshold, because the gradient's scale depends on the loss normalisation and image size."""
-    split_scale_m: float = 0.02
-    """Gaussians larger than this (m, largest axis) are split, smaller ones cloned."""
-    prune_opacity: float = 0.005
-    prune_scale_m: float = 0.5
-    max_gaussians: int = 200000
-    local_map: bool = True
-    """Optimise only the Gaussians the window's keyframes can see (their centres, grown by 3σ, inside a window view);
-    the images are the same, the cost no longer grows with the whole map."""
-    near: float = 0.05
-    far: float = 20.0
-    seed: int = 0
+from .config import MappingConfig  # noqa: F401  (defined there without torch, re-exported)
 
 
 @dataclass
@@ -154,7 +103,12 @@ class SharpFrameModel:
 class SubframeModel:
     """Virtual sub-frames (BRIEF §4): the average, in linear light, of ``n_sub`` renders at poses interpolated from
     ``T_wc_start`` to ``T_wc_end`` (the exposure), each given relative to the keyframe pose so that pose refinement
-    of the keyframe moves the whole exposure with it."""
+    of the keyframe moves the whole exposure with it.
+
+    T_mid_start, T_mid_end: ``[4, 4]`` the exposure start / end cameras in the keyframe's (mid-exposure) camera
+    frame (``T_c_mid_c_start``). The instants are the motion model's ``"endpoints"`` rule (the first and last
+    virtual cameras on the exposure's start and end poses, the paper's ``u = linspace(0, 1, N_sub)``; the middle one,
+    for odd ``n_sub``, exactly at the keyframe pose), on the path of :func:`blurbench.motion.subframe_poses`."""
 
     last_means2d: torch.Tensor | None = None
 
@@ -164,8 +118,8 @@ class SubframeModel:
         self.n_sub = max(1, int(n_sub))
 
     def poses(self, T_wc):
-        return [T_wc @ interpolate_pose(self.T_mid_start, self.T_mid_end, float(u))
-                for u in np.linspace(0.0, 1.0, self.n_sub)]
+        sub = subframe_poses(invert_T(self.T_mid_start), invert_T(self.T_mid_end), self.n_sub, "endpoints")
+        return [T_wc @ invert_T(T_c_s_c_mid) for T_c_s_c_mid in sub]
 
     def predict(self, gmap, kf, K, width, height, pose_delta, cfg):
         rgbs, depths, alphas, m2 = [], [], [], []

@@ -47,7 +47,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..errors import ConfigError
-from ..geometry import invert_T, make_T, rotmat_to_quat, se3_log
+from ..geometry import check_rigid, invert_T, make_T, rotmat_to_quat, se3_log
 
 EDGE_KINDS = ("odometry", "loop")
 ROBUST_KERNELS = (None, "huber", "cauchy")
@@ -337,14 +337,12 @@ class OptimizeResult:
 
 
 def _check_pose(T: np.ndarray, what: str) -> np.ndarray:
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise ConfigError(f"PoseGraph: {what} must be a finite [4, 4] transform, got shape {T.shape}")
-    R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0 or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9:
-        raise ConfigError(f"PoseGraph: {what} is not a rigid transform (rotation not orthonormal to 1e-6 or "
-                          "bottom row not [0, 0, 0, 1]); project it with blurbench.geometry.nearest_rotation")
-    return T.copy()
+    """A copy of ``T`` checked as a ``[4, 4]`` rigid transform (:func:`blurbench.geometry.check_rigid`, its one
+    tolerance). Kept as given, not projected: a fixed node stays bit-exact (the gauge), and the residuals' logarithm
+    (through the quaternion) reads a rotation within the tolerance as its nearest rotation."""
+    if np.shape(T) != (4, 4):
+        raise ConfigError(f"PoseGraph: {what} must be a [4, 4] transform, got shape {np.shape(T)}")
+    return check_rigid(T, f"PoseGraph: {what}")
 
 
 class PoseGraph:

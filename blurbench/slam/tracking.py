@@ -71,129 +71,16 @@ import torch.nn.functional as F
 
 from ..color import LUMA_WEIGHTS, srgb8_to_linear
 from ..errors import BlurbenchError, ConfigError, DataFormatError
-from ..geometry import extrapolate_pose, invert_T, make_T, nearest_rotation, rotation_angle_deg, se3_exp
+from ..geometry import check_rigid, invert_T, nearest_rotation, rotation_angle_deg, se3_exp
+from ..motion import predict_pose
 
 log = logging.getLogger(__name__)
 
 DEPTH_BLOCK_MAX_SPREAD = 0.1  # a 2×2 depth block whose valid values spread by more than 10 % of their mean is a depth edge
 DEPTH_EDGE_MAX_STEP = 0.1  # neighbouring depths differing by more than 10 % of the depth: no depth residual there
-KERNELS = ("huber", "student_t")
 _MAD_TO_SIGMA = 1.4826  # σ of a Gaussian from its median absolute deviation
 
-
-@dataclass
-class TrackingConfig:
-    """Options of :func:`track` (units in brackets; defaults tuned on 7-Scenes redkitchen and the demo scene at
-    320×240).
-
-    levels: pyramid levels used (1 = finest only) [count], default 3; ``prepare_frame`` must have built at least
-        that many.
-    iterations: Gauss–Newton/LM iterations per level, finest first [count], default (10, 15, 20) (a shorter
-        tuple repeats its last entry for further levels).
-    photometric_weight, depth_weight: λ_I and λ_D, weights of the normalised photometric and depth costs
-        [unitless], defaults 1.0 and 1.0 (0 switches a term off).
-    kernel: robust kernel, ``"huber"`` (default) or ``"student_t"``.
-    huber_k_photometric, huber_k_depth: Huber thresholds in units of the robust scale σ [σ], default 1.345
-        (95 % efficiency on Gaussian noise).
-    student_t_nu: degrees of freedom of the Student-t kernel [unitless], default 5.
-    sigma_floor_photometric, sigma_floor_depth_m: lower bounds of the robust scales [intensity], [m], defaults
-        1e-3 and 1e-4 (exact synthetic data would otherwise give σ → 0).
-    min_depth_m, max_depth_m: depth range used (reference pixels and current-frame samples) [m], defaults 0.1
-        and 8.0.
-    min_gradient: finest-level pixel selection threshold on the intensity gradient magnitude [intensity/pixel],
-        default 0.01 (≈ 2.5 sRGB codes per pixel).
-    max_pixels: the most reference pixels per level [count], default 6000; above it, high-gradient pixels
-        (≥ ``min_gradient``) fill 3/4 of the budget and a uniform subset of the others (which still carry the
-        depth term) the rest, both spatially uniform (strided).
-    affine_brightness: estimate the affine brightness ``(a, b)`` [bool], default True.
-    depth_noise_power: depth noise model ``σ_D(Z') = σ_D · Z'^p`` [unitless exponent p, Z' in m], default 0
-        (constant); 2 is the structured-light (Kinect) model, 1 a stereo-like one.
-    edge_margin_px: reference pixels within this many pixels (at their level) of a depth edge or hole are not
-        used [px], default 1: their back-projection is unreliable (mixed pixels, and on Kinect data the colour
-        and depth cameras are not registered).
-    lm_lambda_init, lm_lambda_max: initial and largest Levenberg–Marquardt damping μ (relative to diag H)
-        [unitless], defaults 1e-4 and 1e4.
-    tol_translation_m, tol_rotation_rad: a level converges when a step is smaller than both [m], [rad],
-        defaults 1e-5 and 1e-5.
-    min_valid_pixels: fewest finest-level pixels with a valid photometric residual for ``ok`` [count], default 300.
-    min_valid_ratio: smallest fraction of the selected pixels that land in the current image [0–1], default 0.3.
-    min_inlier_ratio: smallest inlier fraction for ``ok`` [0–1], default 0.5.
-    inlier_photometric: photometric inlier bound [intensity], default 0.1.
-    inlier_depth_m, inlier_depth_rel: depth inlier bound ``inlier_depth_m + inlier_depth_rel · Z'`` [m], [1/1],
-        defaults 0.03 and 0.02.
-    max_scale_photometric, max_scale_depth_m: largest robust residual scale (1.4826 · median |r|) at the
-        finest level's solution for ``ok`` [intensity], [m], defaults 0.05 and 0.05 (a robust statistic: the
-        raw RMS is dominated by occlusions and the unregistered depth edges of Kinect data).
-    max_translation_m, max_rotation_deg: largest plausible motion between the two frames for ``ok`` [m], [deg],
-        defaults 1.0 and 45.
-    """
-
-    levels: int = 3
-    iterations: tuple[int, ...] = (10, 15, 20)
-    photometric_weight: float = 1.0
-    depth_weight: float = 1.0
-    kernel: str = "huber"
-    huber_k_photometric: float = 1.345
-    huber_k_depth: float = 1.345
-    student_t_nu: float = 5.0
-    sigma_floor_photometric: float = 1e-3
-    sigma_floor_depth_m: float = 1e-4
-    min_depth_m: float = 0.1
-    max_depth_m: float = 8.0
-    min_gradient: float = 0.01
-    max_pixels: int = 6000
-    affine_brightness: bool = True
-    depth_noise_power: float = 0.0
-    edge_margin_px: int = 1
-    lm_lambda_init: float = 1e-4
-    lm_lambda_max: float = 1e4
-    tol_translation_m: float = 1e-5
-    tol_rotation_rad: float = 1e-5
-    min_valid_pixels: int = 300
-    min_valid_ratio: float = 0.3
-    min_inlier_ratio: float = 0.5
-    inlier_photometric: float = 0.1
-    inlier_depth_m: float = 0.03
-    inlier_depth_rel: float = 0.02
-    max_scale_photometric: float = 0.05
-    max_scale_depth_m: float = 0.05
-    max_translation_m: float = 1.0
-    max_rotation_deg: float = 45.0
-
-    def __post_init__(self) -> None:
-        if isinstance(self.iterations, int):
-            self.iterations = (self.iterations,)
-        self.iterations = tuple(int(v) for v in self.iterations)
-        self.validate()
-
-    def validate(self) -> None:
-        """Raise :class:`ConfigError` naming the first invalid field."""
-        if self.levels < 1:
-            raise ConfigError(f"TrackingConfig.levels must be >= 1, got {self.levels}")
-        if not self.iterations or any(v < 0 for v in self.iterations):
-            raise ConfigError(f"TrackingConfig.iterations must be non-negative counts, got {self.iterations}")
-        if self.kernel not in KERNELS:
-            raise ConfigError(f"TrackingConfig.kernel must be one of {', '.join(KERNELS)}, not {self.kernel!r}")
-        if self.photometric_weight < 0 or self.depth_weight < 0 or self.photometric_weight + self.depth_weight <= 0:
-            raise ConfigError("TrackingConfig.photometric_weight and depth_weight must be >= 0 and not both 0, got "
-                              f"{self.photometric_weight}, {self.depth_weight}")
-        for name in ("huber_k_photometric", "huber_k_depth", "student_t_nu", "sigma_floor_photometric",
-                     "sigma_floor_depth_m", "lm_lambda_max", "inlier_photometric", "max_scale_photometric",
-                     "max_scale_depth_m"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"TrackingConfig.{name} must be > 0, got {getattr(self, name)}")
-        if not 0 < self.min_depth_m < self.max_depth_m:
-            raise ConfigError(f"TrackingConfig depth range must satisfy 0 < min_depth_m < max_depth_m, got "
-                              f"{self.min_depth_m}, {self.max_depth_m}")
-        if self.max_pixels < 16:
-            raise ConfigError(f"TrackingConfig.max_pixels must be >= 16, got {self.max_pixels}")
-        for name in ("min_valid_ratio", "min_inlier_ratio"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ConfigError(f"TrackingConfig.{name} must lie in [0, 1], got {getattr(self, name)}")
-
-    def iterations_at(self, level: int) -> int:
-        """Iterations at pyramid ``level`` (0 = finest)."""
-        return self.iterations[min(level, len(self.iterations) - 1)]
+from .config import KERNELS, TrackingConfig  # noqa: E402,F401  (defined there without torch, re-exported)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -659,13 +546,8 @@ def track(ref: TrackFrame, cur: TrackFrame, T_ref_cur_init: np.ndarray | None = 
                           f"{cur.device}/{cur.dtype})")
     if ref.encoding != cur.encoding:
         raise ConfigError(f"track: frames use different intensity encodings ({ref.encoding} vs {cur.encoding})")
-    T0 = np.eye(4) if T_ref_cur_init is None else np.asarray(T_ref_cur_init, dtype=np.float64)
-    if T0.shape != (4, 4) or not np.all(np.isfinite(T0)):
-        raise ConfigError(f"track: T_ref_cur_init must be a finite [4, 4] transform, got shape {T0.shape}")
-    dev_orth = float(np.abs(T0[:3, :3].T @ T0[:3, :3] - np.eye(3)).max())
-    if dev_orth > 1e-3 or np.linalg.det(T0[:3, :3]) <= 0:
-        raise ConfigError(f"track: T_ref_cur_init's rotation is not a rotation (|RᵀR − I| = {dev_orth:.2e})")
-    T0 = make_T(nearest_rotation(T0[:3, :3]), T0[:3, 3])  # rounding drift would otherwise compound in chains
+    # projected onto SE(3): rounding drift would otherwise compound in chains
+    T0 = np.eye(4) if T_ref_cur_init is None else check_rigid(T_ref_cur_init, "track: T_ref_cur_init", project=True)
     M = invert_T(T0)  # T_cur_ref, the parameter the increments act on
     ab = np.array([1.0, 0.0])
     use_depth = cur.depth is not None and cfg.depth_weight > 0
@@ -824,15 +706,6 @@ def frame_arrays(frame: Any, width: int | None = None, height: int | None = None
     return rgb, d, k.scaled(w, h).K
 
 
-def predict_constant_velocity(T_prev2: np.ndarray | None, T_prev: np.ndarray, t_prev2: float | None, t_prev: float,
-                t_cur: float) -> np.ndarray:
-    """Constant-velocity prediction of ``T_wc`` at ``t_cur`` from the last two poses (the last pose when
-    there is only one)."""
-    if T_prev2 is None or t_prev2 is None or t_prev <= t_prev2:
-        return T_prev
-    return extrapolate_pose(T_prev2, T_prev, 1.0 + (t_cur - t_prev) / (t_prev - t_prev2))
-
-
 def chain_odometry(seq: Any, cfg: TrackingConfig | None = None, width: int = 320, height: int = 240,
                    max_frames: int | None = None, device: str | torch.device | None = None,
                    stats: dict[str, Any] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -865,7 +738,7 @@ def chain_odometry(seq: Any, cfg: TrackingConfig | None = None, width: int = 320
         if d is None:
             raise BlurbenchError(f"chain_odometry: frame {i} of {getattr(seq, 'name', '?')} has no depth")
         cur = prepare_frame(rgb, d, K, cfg.levels, dev)
-        pred = predict_constant_velocity(T[i - 2] if i >= 2 else None, T[i - 1], ts[i - 2] if i >= 2 else None, ts[i - 1], ts[i])
+        pred = predict_pose(T[i - 2] if i >= 2 else None, T[i - 1], ts[i - 2] if i >= 2 else None, ts[i - 1], ts[i])
         init = invert_T(T[i - 1]) @ pred
         res = track(prev, cur, init, cfg)
         t_track += res.time_s

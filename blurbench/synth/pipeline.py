@@ -46,6 +46,7 @@ from ..datasets.tum import TumWriter, depth_to_png16
 from ..errors import ConfigError
 from ..geometry import invert_T, pose_to_tum
 from ..io import write_image, write_json_atomic, write_text_atomic
+from ..motion import exposure_instants, frame_period_s
 from ..progress import progress_bar, progress_counter
 from .config import SynthConfig
 from .defocus import ThinLens, apply_defocus
@@ -104,9 +105,11 @@ def burst_phase(cfg: SynthConfig) -> int:
     return int(np.random.default_rng([cfg.seed, 0x6275]).integers(cfg.burst_every))
 
 
-def subframe_times(t_mid: float, exposure_s: float, n: int) -> np.ndarray:
-    """Midpoint-rule instants of ``n`` sub-frames in ``[t_mid − E/2, t_mid + E/2]``."""
-    return t_mid + ((np.arange(n) + 0.5) / n - 0.5) * exposure_s
+def subframe_times(t_mid: float, exposure_s: float, n: int, rule: str = "midpoint") -> np.ndarray:
+    """``[n]`` instants (s) in the exposure ``[t_mid − E/2, t_mid + E/2]`` by the motion model's ``rule``
+    (:func:`blurbench.motion.exposure_instants`): ``"midpoint"`` for the sub-frames that are averaged (each stands
+    for ``1/n`` of the exposure), ``"endpoints"`` for a path sampled from its start to its end."""
+    return t_mid + (exposure_instants(n, rule) - 0.5) * exposure_s
 
 
 def blur_path_lengths(depth_m: np.ndarray, K: np.ndarray, T_mid: np.ndarray, poses: np.ndarray,
@@ -308,7 +311,7 @@ def _frame_context(seq: Sequence, cfg: SynthConfig, indices: list[int] | None = 
         raise ConfigError("defocus needs per-pixel depth; this input has none (use an RGB-D sequence or the demo)")
     lens = ThinLens(cfg.focal_length_mm, cfg.f_number, cfg.focus_m) if wants_defocus else None
     ts = seq.timestamps_s
-    dt = float(np.median(np.diff(ts))) if len(ts) > 1 else 1.0 / 30.0
+    dt = frame_period_s(ts)
     sensor = cfg.sensor.resolved()
     if gains is None:
         gains = {}
@@ -437,7 +440,7 @@ def _synthesize_frame(seq, ctx: _Context, cfg: SynthConfig, i: int, out: Path
         if E == 0:
             path_mean = path_max = 0.0
         elif mid.depth_m is not None:
-            fine = seq.pose_at(t_mid + np.linspace(-E / 2, E / 2, 17))  # the path, sampled finer than N
+            fine = seq.pose_at(subframe_times(t_mid, E, 17, "endpoints"))  # the whole path, finer than N
             pl = blur_path_lengths(mid.depth_m, K, T_mid, fine, distortion=seq.intrinsics.distortion)
             if pl.size:
                 path_mean, path_max = float(pl.mean()), float(pl.max())

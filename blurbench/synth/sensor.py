@@ -53,7 +53,6 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-import cv2
 import numpy as np
 
 from ..color import LUMA_WEIGHTS, linear_to_srgb8
@@ -208,6 +207,8 @@ def integrate_depth(depths_m: list[np.ndarray], min_valid_fraction: float = 0.5)
 
 def registration_transform(t_m: tuple[float, ...], rot_deg: tuple[float, ...]) -> np.ndarray:
     """``T_c_d`` [4, 4]: the depth camera in the colour camera frame (rotation vector in degrees, translation m)."""
+    import cv2  # here, not at the top: SensorConfig is imported by `blurbench --help`, which needs no OpenCV
+
     R, _ = cv2.Rodrigues(np.radians(np.asarray(rot_deg, dtype=np.float64)).reshape(3, 1))
     T = np.eye(4)
     T[:3, :3] = R
@@ -300,6 +301,8 @@ def correlated_normal(shape: tuple[int, int], sigma_px: float, rng: np.random.Ge
     n = rng.standard_normal(shape)
     if sigma_px <= 0:
         return n
+    import cv2
+
     r = max(1, int(math.ceil(3 * sigma_px)))
     k = cv2.getGaussianKernel(2 * r + 1, sigma_px).astype(np.float64)[:, 0]
     out = cv2.sepFilter2D(n, cv2.CV_64F, k, k, borderType=cv2.BORDER_REFLECT_101)

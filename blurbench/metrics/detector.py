@@ -1,0 +1,267 @@
+"""The ``detector.json`` format: the blur detector ``blurbench rank-metrics`` calibrates and the SLAM front end
+loads. This module owns the format — :mod:`blurbench.metrics.rank` writes through :class:`DetectorFile`,
+:class:`blurbench.slam.frontend.Detector` reads through it.
+
+Schema ``blurbench.detector.v1`` (a JSON object, keys in this order; ``metric``, ``lower_better`` and ``threshold``
+required, the rest optional — written when known):
+
+=====================  ==========================================================================================
+``schema``             ``"blurbench.detector.v1"`` (the format's version)
+``metric``             registered metric name (:func:`blurbench.metrics.resolve`)
+``lower_better``       the metric's polarity (must agree with the registry)
+``threshold``          the calibrated threshold, **in the metric's own units** (its native score scale)
+``blurry_when``        ``"below"`` (higher = sharper metric) or ``"above"`` (lower = sharper): blurry when the
+                       score is below / above ``threshold``; follows from ``lower_better`` (derived when absent)
+``rule``               the same in words, ``"a frame is blurry when <metric> <|> <threshold:.6g>"`` (derived;
+                       a stored one must match)
+``calibration``        ``{"method": text, "balanced_accuracy", "tpr", "tnr", "auc": fractions in [0, 1], "pairs":
+                       count}``: how the threshold was chosen and how well it separates the study's images (TPR:
+                       sharp called sharp; TNR: blurry called blurry)
+``consistency``        the study's consistency of the metric, accuracy · \\|d\\| / 100 (unitless; may be ``Infinity``)
+``accuracy``           pair accuracy in **percent** (blurry image scored worse than its sharp partner)
+``effect_size``        Cohen's d of the paired differences (unitless; may be ``Infinity``)
+``created``            local time the study wrote the file, ``YYYY-MM-DDTHH:MM:SS``
+``blurbench``          the blurbench version that wrote it
+``data``               the sources of the study's pairs (sorted names)
+=====================  ==========================================================================================
+
+Reading (:meth:`DetectorFile.load`, :meth:`DetectorFile.from_json`) validates every field and raises
+:class:`~blurbench.errors.DataFormatError` naming the file and the field; unknown keys are refused (a typo would
+otherwise be ignored silently). Writing (:meth:`DetectorFile.write`) is atomic. ``to_json(from_json(text))`` gives
+``text`` back for any file this module wrote.
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..errors import ConfigError, DataFormatError, DataMissingError
+from ..io import write_text_atomic
+
+SCHEMA = "blurbench.detector.v1"
+BLURRY_WHEN = ("below", "above")
+EXPECTED = ('{"schema": "blurbench.detector.v1", "metric": NAME, "lower_better": BOOL, "threshold": NUMBER, '
+            '"blurry_when": "below"|"above", ...} (blurbench.metrics.detector)')
+CALIBRATION_METHOD = ("maximum balanced accuracy over the pooled sharp (positive) and blurry images of the pairs")
+"""How :func:`blurbench.metrics.study.calibrate_threshold` chooses the threshold (the ``calibration.method`` text)."""
+
+_KEYS = ("schema", "metric", "lower_better", "threshold", "blurry_when", "rule", "calibration", "consistency",
+         "accuracy", "effect_size", "created", "blurbench", "data")
+_CALIBRATION_KEYS = ("method", "balanced_accuracy", "tpr", "tnr", "auc", "pairs")
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """How the threshold was calibrated and how it did on the study's images (rates are fractions in [0, 1])."""
+
+    method: str
+    balanced_accuracy: float
+    tpr: float
+    """Sharp images called sharp."""
+    tnr: float
+    """Blurry images called blurry."""
+    auc: float
+    pairs: int
+    """Pairs whose both images the metric scored."""
+
+
+@dataclass(frozen=True)
+class DetectorFile:
+    """The content of a ``detector.json`` (module docstring: fields, units, polarity)."""
+
+    metric: str
+    lower_better: bool
+    threshold: float
+    """In the metric's own units."""
+    blurry_when: str | None = None
+    """``"below"`` / ``"above"``; None: derived from ``lower_better``."""
+    calibration: Calibration | None = None
+    consistency: float | None = None
+    accuracy: float | None = None
+    """Percent."""
+    effect_size: float | None = None
+    created: str | None = None
+    blurbench: str | None = None
+    """The version of blurbench that wrote the file."""
+    data: tuple[str, ...] | None = None
+    schema: str = field(default=SCHEMA)
+
+    def __post_init__(self) -> None:
+        if self.blurry_when is None:
+            object.__setattr__(self, "blurry_when", "above" if self.lower_better else "below")
+        if self.data is not None:
+            object.__setattr__(self, "data", tuple(self.data))
+        _validate(self)
+
+    @property
+    def rule(self) -> str:
+        """The rule in words, e.g. ``"a frame is blurry when s3 < 0.3342"``."""
+        return f"a frame is blurry when {self.metric} {'<' if self.blurry_when == 'below' else '>'} {self.threshold:.6g}"
+
+    # -- writing
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON object, keys in the schema's order; optional fields that are None are left out."""
+        d: dict[str, Any] = {"schema": self.schema, "metric": self.metric, "lower_better": self.lower_better,
+                             "threshold": self.threshold, "blurry_when": self.blurry_when, "rule": self.rule}
+        if self.calibration is not None:
+            d["calibration"] = {k: getattr(self.calibration, k) for k in _CALIBRATION_KEYS}
+        for k in ("consistency", "accuracy", "effect_size", "created", "blurbench"):
+            if getattr(self, k) is not None:
+                d[k] = getattr(self, k)
+        if self.data is not None:
+            d["data"] = list(self.data)
+        return d
+
+    def to_json(self) -> str:
+        """The file's text: the object indented by 2, one trailing newline (what :meth:`write` writes)."""
+        return json.dumps(self.to_dict(), indent=2) + "\n"
+
+    def write(self, path: str | Path) -> Path:
+        """Write the file atomically (a temporary name, then renamed); returns ``path``."""
+        write_text_atomic(path, self.to_json())
+        return Path(path)
+
+    # -- reading
+    @classmethod
+    def from_dict(cls, d: Any, source: str | Path | None = None, registry: bool = True) -> "DetectorFile":
+        """Validate a parsed ``detector.json``; ``source`` names it in errors. ``registry``: also check that the
+        metric is registered here with the file's polarity."""
+        where = source or "<detector>"
+
+        def bad(key: str, msg: str) -> DataFormatError:
+            return DataFormatError(where, f"field {key!r}: {msg}", expected=EXPECTED)
+
+        if not isinstance(d, dict):
+            raise DataFormatError(where, f"a detector must be a JSON object, got {type(d).__name__}",
+                                  expected=EXPECTED)
+        unknown = [k for k in d if k not in _KEYS]
+        if unknown:
+            hints = []
+            for k in unknown:
+                close = difflib.get_close_matches(str(k), _KEYS, n=1)
+                hints.append(f"{k!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+            raise DataFormatError(where, f"unknown field(s) {', '.join(hints)}", expected=EXPECTED)
+        if d.get("schema") != SCHEMA:
+            raise bad("schema", f"schema is {d.get('schema')!r}, not {SCHEMA!r}")
+        for key in ("metric", "lower_better", "threshold"):
+            if key not in d:
+                raise bad(key, "missing")
+        if not isinstance(d["metric"], str) or not d["metric"].strip():
+            raise bad("metric", f"must be a metric name, got {d['metric']!r}")
+        if not isinstance(d["lower_better"], bool):
+            raise bad("lower_better", f"must be true or false, got {d['lower_better']!r}")
+        if not _is_number(d["threshold"]) or not math.isfinite(d["threshold"]):
+            raise bad("threshold", f"must be a finite number (the metric's own units), got {d['threshold']!r}")
+        cal = d.get("calibration")
+        if cal is not None:
+            if not isinstance(cal, dict):
+                raise bad("calibration", f"must be an object {{{', '.join(_CALIBRATION_KEYS)}}}, got {cal!r}")
+            odd = sorted(set(_CALIBRATION_KEYS) ^ set(cal))
+            if odd:
+                raise bad("calibration", f"keys {', '.join(map(repr, odd))} missing or unknown "
+                                         f"(needs exactly {', '.join(_CALIBRATION_KEYS)})")
+            if not isinstance(cal["method"], str):
+                raise bad("calibration.method", f"must be text, got {cal['method']!r}")
+            if not isinstance(cal["pairs"], int) or isinstance(cal["pairs"], bool) or cal["pairs"] < 0:
+                raise bad("calibration.pairs", f"must be a count (integer >= 0), got {cal['pairs']!r}")
+            for k in ("balanced_accuracy", "tpr", "tnr", "auc"):
+                if not _is_number(cal[k]) or not 0.0 <= cal[k] <= 1.0:
+                    raise bad(f"calibration.{k}", f"must be a fraction in [0, 1], got {cal[k]!r}")
+            cal = Calibration(cal["method"], float(cal["balanced_accuracy"]), float(cal["tpr"]), float(cal["tnr"]),
+                              float(cal["auc"]), cal["pairs"])
+        for k in ("consistency", "accuracy", "effect_size"):
+            if k in d and not _is_number(d[k]):
+                raise bad(k, f"must be a number, got {d[k]!r}")
+        for k in ("created", "blurbench"):
+            if k in d and not isinstance(d[k], str):
+                raise bad(k, f"must be text, got {d[k]!r}")
+        if "data" in d and (not isinstance(d["data"], list) or not all(isinstance(x, str) for x in d["data"])):
+            raise bad("data", f"must be a list of source names, got {d['data']!r}")
+        if "blurry_when" in d and d["blurry_when"] not in BLURRY_WHEN:
+            raise bad("blurry_when", f"blurry_when is {d['blurry_when']!r}, not 'below' or 'above'")
+        if registry:  # before the consistency of blurry_when with lower_better: the registry knows the polarity
+            _check_registry(d["metric"], d["lower_better"], where)
+        try:
+            out = cls(d["metric"], d["lower_better"], float(d["threshold"]), d.get("blurry_when"), cal,
+                      *(float(d[k]) if k in d else None for k in ("consistency", "accuracy", "effect_size")),
+                      d.get("created"), d.get("blurbench"), tuple(d["data"]) if "data" in d else None)
+        except _FieldError as e:
+            raise bad(e.key, e.msg) from None
+        if "rule" in d and d["rule"] != out.rule:
+            raise bad("rule", f"{d['rule']!r} does not match metric, blurry_when and threshold (expected "
+                              f"{out.rule!r})")
+        return out
+
+    @classmethod
+    def from_json(cls, text: str, source: str | Path | None = None, registry: bool = True) -> "DetectorFile":
+        """Parse and validate the text of a ``detector.json`` (:meth:`from_dict`)."""
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise DataFormatError(source or "<detector>", f"not valid JSON ({e.msg}, column {e.colno})",
+                                  line=e.lineno, expected="a JSON object") from None
+        return cls.from_dict(d, source=source, registry=registry)
+
+    @classmethod
+    def load(cls, path: str | Path, registry: bool = True) -> "DetectorFile":
+        """Read and validate a ``detector.json``; :class:`~blurbench.errors.DataMissingError` when it is not there."""
+        p = Path(path).expanduser()
+        if not p.is_file():
+            raise DataMissingError(f"detector file not found: {p}",
+                                   hint="run `blurbench rank-metrics PAIRS --out DIR` to make DIR/detector.json, or "
+                                        "leave --detector unset for the committed default")
+        try:
+            text = p.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as e:
+            raise DataFormatError(p, f"cannot read the detector ({e})", expected="a JSON object") from None
+        return cls.from_json(text, source=p, registry=registry)
+
+    def check_registry(self, source: str | Path | None = None) -> None:
+        """The metric is registered here and its polarity is the file's (else a :class:`DataFormatError`)."""
+        _check_registry(self.metric, self.lower_better, source or "<detector>")
+
+
+def _check_registry(metric: str, lower_better: bool, where: str | Path) -> None:
+    from .registry import resolve
+
+    try:
+        spec = resolve(metric)
+    except ConfigError as e:
+        raise DataFormatError(where, f"field 'metric': {e}", expected=EXPECTED) from None
+    if spec.lower_better != lower_better:
+        raise DataFormatError(where, f"field 'lower_better': the file says {str(lower_better).lower()} but metric "
+                                     f"{spec.name} has lower_better={str(spec.lower_better).lower()} in the registry "
+                                     "(a detector.json from another version?)", expected=EXPECTED)
+
+
+class _FieldError(ValueError):
+    def __init__(self, key: str, msg: str):
+        super().__init__(f"field {key!r}: {msg}")
+        self.key, self.msg = key, msg
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _validate(f: DetectorFile) -> None:
+    """Checks of a constructed :class:`DetectorFile` (also when built in code, e.g. by the study)."""
+    if f.schema != SCHEMA:
+        raise _FieldError("schema", f"schema is {f.schema!r}, not {SCHEMA!r}")
+    if not isinstance(f.metric, str) or not f.metric.strip():
+        raise _FieldError("metric", f"must be a metric name, got {f.metric!r}")
+    if not isinstance(f.lower_better, bool):
+        raise _FieldError("lower_better", f"must be a bool, got {f.lower_better!r}")
+    if not _is_number(f.threshold) or not math.isfinite(f.threshold):
+        raise _FieldError("threshold", f"must be a finite number (the metric's own units), got {f.threshold!r}")
+    if f.blurry_when not in BLURRY_WHEN:
+        raise _FieldError("blurry_when", f"blurry_when is {f.blurry_when!r}, not 'below' or 'above'")
+    expect = "above" if f.lower_better else "below"
+    if f.blurry_when != expect:
+        raise _FieldError("blurry_when", f"blurry_when={f.blurry_when!r} contradicts lower_better="
+                                         f"{str(f.lower_better).lower()} (expected {expect!r})")
