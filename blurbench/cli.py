@@ -245,9 +245,43 @@ def cmd_datasets_verify(args: argparse.Namespace) -> int:
     return 0 if rep.ok else 1
 
 
+EVO_FORMATS = ("tum", "kitti", "euroc")
+
+
+def _evo_positional_form(args: argparse.Namespace) -> None:
+    """``blurbench eval FORMAT REF EST [-a] [-s]`` as evo_ape users type it, mapped onto --gt/--est/--align and the
+    formats: evo aligns nothing without -a (alignment none), -a is SE(3), -a -s Sim(3); -s alone (evo's scale-only
+    correction) has no blurbench equivalent and is refused. euroc: the reference is EuRoC's csv, the estimate is
+    detected (evo expects TUM)."""
+    pos = list(args.evo or [])
+    if not pos:
+        if args.evo_scale:
+            args.cfg_alignment = _with_scale(args.cfg_alignment or "se3")
+        return
+    if len(pos) != 3 or pos[0] not in EVO_FORMATS:
+        raise BlurbenchError(f"eval takes FORMAT REF EST ({'|'.join(EVO_FORMATS)}) or --est/--gt, got "
+                             f"{' '.join(pos)}")
+    if args.est or args.gt:
+        raise BlurbenchError("give the trajectories either as FORMAT REF EST or with --est/--gt, not both")
+    fmt, args.gt, args.est = pos
+    args.cfg_gt_format = args.cfg_gt_format or fmt
+    if fmt != "euroc":
+        args.cfg_est_format = args.cfg_est_format or fmt
+    align = args.cfg_alignment or ("se3" if args.evo_align else "none")
+    args.cfg_alignment = _with_scale(align) if args.evo_scale else align
+
+
+def _with_scale(align: str) -> str:
+    if align == "none":
+        raise BlurbenchError("-s/--correct_scale without -a (evo's scale-only correction) is not supported: use -a -s "
+                             "(Sim(3) alignment) or --align sim3")
+    return "sim3"
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from .evaluation.run import EvalConfig, evaluate, format_table, run_eval
 
+    _evo_positional_form(args)
     cfg = _build(EvalConfig, args)
     inputs = dict(renders=args.renders, gt_images=args.gt_images, keyframes=args.keyframes)
     if args.out:  # the library writes metrics.json, the plots and config.yaml
@@ -257,6 +291,23 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(format_table(result))
     if written:
         print(f"\nwrote {', '.join(p.name for p in written)} to {args.out}")
+    return 0
+
+
+def cmd_export_colmap(args: argparse.Namespace) -> int:
+    from .slam.export import export_colmap
+
+    r = export_colmap(args.run_dir, args.out_dir, layout=args.layout)
+    print(f"wrote a COLMAP text model ({r['images']} images, {r['points']} points) to {r['model']}")
+    return 0
+
+
+def cmd_export_g2o(args: argparse.Namespace) -> int:
+    from .slam.export import export_g2o
+
+    r = export_g2o(args.run_dir, args.out)
+    print(f"wrote {r['vertices']} vertices, {r['odometry_edges']} odometry and {r['loop_edges']} loop edges to "
+          f"{r['path']}")
     return 0
 
 
@@ -496,10 +547,18 @@ def build_parser() -> argparse.ArgumentParser:
                                    "torchvision and the AlexNet weights at $TORCH_HOME/hub/checkpoints/"
                                    "alexnet-owt-7be5be79.pth; without them the column is reported as unavailable.")
     _add_common(e)
+    e.add_argument("evo", nargs="*", metavar="FORMAT REF EST",
+                   help="evo's positional form (as `evo_ape tum ref.txt est.txt -a -s`): FORMAT tum, kitti or euroc, "
+                        "then the reference and the estimate; alignment none unless -a (default: use --est/--gt)")
     e.add_argument("--est", default=None, metavar="FILE", help="estimated trajectory (TUM, KITTI or EuRoC)")
     e.add_argument("--gt", default=None, metavar="FILE", help="ground-truth trajectory (TUM, KITTI or EuRoC)")
-    e.add_argument("--align", dest="cfg_alignment", choices=("se3", "sim3", "none"), default=None,
-                   help="alignment: se3 for RGB-D, sim3 for monocular, none (default: se3)")
+    e.add_argument("--align", dest="cfg_alignment", choices=("se3", "sim3", "none"), default=None, nargs="?",
+                   const="se3", help="alignment: se3 for RGB-D, sim3 for monocular, none; bare --align: se3 "
+                                     "(default: se3; none in the positional form)")
+    e.add_argument("-a", dest="evo_align", action="store_true",
+                   help="evo's -a: align with SE(3) (the same as --align se3)")
+    e.add_argument("-s", "--correct_scale", "--correct-scale", dest="evo_scale", action="store_true",
+                   help="evo's -s: with -a, align with Sim(3) (the same as --align sim3)")
     e.add_argument("--max-diff", dest="cfg_max_diff_s", default=None, metavar="S",
                    help="association: maximum timestamp difference in seconds (default: 0.01, as evo)")
     e.add_argument("--offset", dest="cfg_offset_s", default=None, metavar="S",
@@ -648,6 +707,29 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_dataclass_options(sl, SlamConfig, "SLAM options")
     sl.set_defaults(func=cmd_slam)
+
+    x = sub.add_parser("export", help="a finished SLAM run in formats other tools read (COLMAP text model, g2o)")
+    xsub = x.add_subparsers(dest="export_command", metavar="FORMAT", required=True)
+    xc = xsub.add_parser("colmap", help="COLMAP text model: cameras.txt (PINHOLE), images.txt (keyframe poses, "
+                                        "world-to-camera), points3D.txt (Gaussian centres and colours), images/",
+                         description="Write a SLAM run folder as a COLMAP text model with the keyframes' input images "
+                                     "at the processing size, readable by COLMAP, pycolmap and 3DGS trainers.")
+    _add_common(xc)
+    xc.add_argument("run_dir", metavar="RUN_DIR", help="a finished `blurbench slam` output folder")
+    xc.add_argument("out_dir", metavar="OUT_DIR", help="folder to write the model and images/ into")
+    xc.add_argument("--layout", choices=("flat", "3dgs"), default="flat",
+                    help="flat: the text files in OUT_DIR; 3dgs: under OUT_DIR/sparse/0/ as the reference 3DGS "
+                         "trainer expects (default: flat)")
+    xc.set_defaults(func=cmd_export_colmap)
+    xg = xsub.add_parser("g2o", help="the pose graph as g2o: VERTEX_SE3:QUAT per keyframe, EDGE_SE3:QUAT per "
+                                     "odometry and loop edge with its information matrix",
+                         description="Write a SLAM run's pose graph (final keyframe poses, odometry and loop edges) "
+                                     "as a g2o file; the information matrices are converted to g2o's quaternion "
+                                     "rotation error (blurbench.slam.export).")
+    _add_common(xg)
+    xg.add_argument("run_dir", metavar="RUN_DIR", help="a finished `blurbench slam` output folder")
+    xg.add_argument("out", metavar="OUT.g2o", help="the g2o file to write")
+    xg.set_defaults(func=cmd_export_g2o)
 
     d = sub.add_parser("datasets", help="list, inspect, download and verify sequences")
     dsub = d.add_subparsers(dest="datasets_command", metavar="ACTION", required=True)

@@ -79,3 +79,41 @@ def test_eval_renders_only(tmp_path, capsys):
     write_image(tmp_path / "r" / "001.png", np.zeros((20, 20, 3), np.uint8))
     assert main(["eval", "--renders", str(tmp_path / "r"), "--gt-images", str(tmp_path / "g")]) == 2
     assert "001.png" in capsys.readouterr().err
+
+
+FIGURES = ("ate_rmse_m", "ate_mean_m", "ate_max_m", "rpe_trans_rmse_m", "rpe_rot_rmse_deg", "num_associated",
+           "alignment", "scale")
+
+
+@pytest.mark.parametrize("evo_flags,align", [(["-a"], "se3"), (["-a", "-s"], "sim3"), ([], "none"),
+                                             (["--align", "--correct_scale"], "sim3")])
+def test_evo_positional_form_equals_flag_form(fr1, tmp_path, evo_flags, align):
+    gt, est = fr1
+    a, b = tmp_path / "evo", tmp_path / "flags"
+    assert main(["-q", "eval", "tum", str(gt), str(est), *evo_flags, "--no-plots", "--out", str(a)]) == 0
+    assert main(["-q", "eval", "--est", str(est), "--gt", str(gt), "--align", align, "--no-plots",
+                 "--out", str(b)]) == 0
+    ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (a, b))
+    assert ma["alignment"] == align
+    assert {k: ma[k] for k in FIGURES} == {k: mb[k] for k in FIGURES}
+
+
+def test_evo_positional_form_maps_formats_and_refuses_what_it_cannot_do(fr1, capsys):
+    from blurbench.cli import _evo_positional_form, build_parser
+
+    p = build_parser()
+    for fmt, est_fmt in (("tum", "tum"), ("kitti", "kitti"), ("euroc", None)):
+        args = p.parse_args(["eval", fmt, "ref.txt", "est.txt", "-a"])
+        _evo_positional_form(args)
+        assert (args.gt, args.est, args.cfg_gt_format, args.cfg_est_format, args.cfg_alignment) == (
+            "ref.txt", "est.txt", fmt, est_fmt, "se3")
+    args = p.parse_args(["eval", "--est", "e", "--gt", "g", "-s"])  # flag form: -s turns the default se3 into sim3
+    _evo_positional_form(args)
+    assert args.cfg_alignment == "sim3"
+    gt, est = fr1
+    assert main(["eval", "tum", str(gt), str(est), "-s"]) == 2  # evo's scale-only correction
+    assert "-s/--correct_scale without -a" in capsys.readouterr().err
+    assert main(["eval", "bag", str(gt), str(est)]) == 2
+    assert "FORMAT REF EST" in capsys.readouterr().err
+    assert main(["eval", "tum", str(gt), str(est), "--est", str(est)]) == 2
+    assert "not both" in capsys.readouterr().err

@@ -1,8 +1,9 @@
 """A resumed SLAM run writes what an uninterrupted one does: the same trajectory, keyframes and per-frame records
 (timings aside), whether it stopped in a crash (the last periodic checkpoint) or by Ctrl-C (the checkpoint
 written on the way out) — every stage's state is in the checkpoint, and keyframes are rebuilt with the live loop's
-builder (the same tracking image). ``map.ply`` is not compared: the Gaussians differ in their last bits from run to
-run even uninterrupted (the native rasteriser's multi-threaded gradient sums; densification follows them)."""
+builder (the same tracking image), and the map (``map.ply``) is the same to the byte: densification draws from the
+mapper's own generator, whose state the checkpoint keeps. Two uninterrupted runs give one map too (torch's global
+generator, which a fresh process seeds at random, is not used)."""
 
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ TIMINGS = {"time_s", "route_s", "track_s", "keyframe_s"}
 def _outputs(out) -> dict[str, object]:
     rows = [{k: v for k, v in r.items() if k not in TIMINGS} for r in csv.DictReader(open(out / "frames.csv"))]
     return {"trajectory": (out / "trajectory.txt").read_bytes(), "keyframes": (out / "keyframes.txt").read_bytes(),
-            "frames": rows}
+            "frames": rows, "map": (out / "map.ply").read_bytes()}
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +38,7 @@ def seq():
 @pytest.fixture(scope="module")
 def uninterrupted(seq, tmp_path_factory):
     out = tmp_path_factory.mktemp("resume") / "full"
-    torch.manual_seed(0)
+    torch.manual_seed(0)  # not what the run depends on: the resumed runs below use other global seeds
     res = SlamSystem(seq, build_config(SlamConfig, CFG), out, progress=False).run()
     assert res.keyframes >= 4 and not res.interrupted
     return _outputs(out)
@@ -47,7 +48,7 @@ def uninterrupted(seq, tmp_path_factory):
 def test_resumed_run_equals_uninterrupted(seq, uninterrupted, tmp_path, how):
     cfg = build_config(SlamConfig, CFG)
     out = tmp_path / "o"
-    torch.manual_seed(0)
+    torch.manual_seed(7)
     sysm = SlamSystem(seq, cfg, out, progress=False)
     real_step = sysm.step
     stop = 6 if how == "crash" else 5
@@ -68,5 +69,5 @@ def test_resumed_run_equals_uninterrupted(seq, uninterrupted, tmp_path, how):
     done = SlamSystem(seq, cfg, out, progress=False).run(resume=True)
     assert not done.interrupted and done.frames == len(seq)
     got = _outputs(out)
-    for name in ("trajectory", "keyframes", "frames"):
+    for name in ("trajectory", "keyframes", "frames", "map"):
         assert got[name] == uninterrupted[name], name

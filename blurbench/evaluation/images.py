@@ -15,6 +15,9 @@ exposure compensation):
   (re-exported here with :func:`ssim_torch`, the differentiable mean of the mapping losses);
 - :func:`lpips_distance`: LPIPS through the optional ``lpips`` package; raises :class:`LpipsUnavailable`
   (never a made-up number) when the package or the backbone weights are not there (:func:`lpips_status`);
+- ``st_lpips``: shift-tolerant LPIPS (Ghildyal & Liu 2022, AlexNet), blurbench's own network in
+  :mod:`blurbench.evaluation.stlpips` with the weights the optional ``stlpips-pytorch`` package ships
+  (:func:`~blurbench.evaluation.stlpips.stlpips_status` says when it is unavailable, and why);
 - :func:`fit_exposure` / :func:`apply_exposure`: per-channel affine ``gt ≈ a·pred + b`` (least squares).
 """
 
@@ -32,6 +35,7 @@ import torch
 
 from ..errors import BlurbenchError, DataFormatError, DataMissingError
 from ..io import list_images, read_rgb
+from .stlpips import StlpipsUnavailable, st_lpips_distance, stlpips_status
 from ..ssim import (SSIM_K1, SSIM_K2, SSIM_MIN_SIZE, SSIM_SIGMA, SSIM_TRUNCATE,  # noqa: F401  (re-exported)
                     _as_float_image, _blur_matrix, _gaussian_blur, _gaussian_taps, _resolve, _ssim_chw, _ssim_map_t,
                     _symmetric_index, _to_chw_tensor, ssim, ssim_map, ssim_torch)
@@ -235,8 +239,8 @@ def apply_exposure(pred: Any, a: Any, b: Any) -> np.ndarray:
 
 
 def evaluate_pair(pred_u8: np.ndarray, gt_u8: np.ndarray, mask: Any = None, exposure_compensation: bool = False,
-                  *, compute_lpips: bool = True, lpips_net: str = "alex",
-                  device: str | torch.device | None = None) -> dict[str, Any]:
+                  *, compute_lpips: bool = True, lpips_net: str = "alex", compute_st_lpips: bool = False,
+                  st_lpips_net: str = "alex", device: str | torch.device | None = None) -> dict[str, Any]:
     """Metrics of one rendering against its ground truth.
 
     ``pred_u8``, ``gt_u8``: ``[H, W, 3] uint8`` sRGB codes as stored (RGB); they are scaled to [0, 1] (÷255),
@@ -245,7 +249,8 @@ def evaluate_pair(pred_u8: np.ndarray, gt_u8: np.ndarray, mask: Any = None, expo
     the per-channel affine :func:`fit_exposure` (then clipped to [0, 1]).
 
     Returns ``{"psnr_db", "ssim", "lpips"}`` (``lpips`` is ``None`` when unavailable or ``compute_lpips`` is
-    false) plus ``"exposure": {"a": [3], "b": [3]}`` when compensated.
+    false), plus ``"st_lpips"`` (shift-tolerant LPIPS, ``None`` when unavailable) with ``compute_st_lpips``, plus
+    ``"exposure": {"a": [3], "b": [3]}`` when compensated.
     """
     for name, img in (("pred_u8", pred_u8), ("gt_u8", gt_u8)):
         if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
@@ -266,6 +271,16 @@ def evaluate_pair(pred_u8: np.ndarray, gt_u8: np.ndarray, mask: Any = None, expo
             lp = lpips_distance(pred, gt, lpips_net, device=device)
         except LpipsUnavailable:
             lp = None
+    if compute_st_lpips:
+        from .stlpips import MIN_SIZE
+
+        try:
+            if min(pred.shape[:2]) < MIN_SIZE[st_lpips_net]:
+                raise StlpipsUnavailable(f"the image ({pred.shape[1]}x{pred.shape[0]}) is smaller than the "
+                                         f"{MIN_SIZE[st_lpips_net]} px per side the network needs")
+            out["st_lpips"] = st_lpips_distance(pred, gt, st_lpips_net, device=device)
+        except StlpipsUnavailable:
+            out["st_lpips"] = None
     return {"psnr_db": psnr(pred, gt, mask), "ssim": ssim(pred, gt, device=device), "lpips": lp, **out}
 
 
@@ -307,10 +322,11 @@ def evaluate_folders(renders_dir: str | Path, gt_dir: str | Path, exposure_compe
     both files when a rendering and its ground truth differ in size.
 
     Returns ``{"renders_dir", "gt_dir", "exposure_compensation", "count", "rows": [{"name", "render", "gt",
-    "psnr_db", "ssim", "lpips"[, "exposure"]}], "mean": {"psnr_db", "ssim", "lpips"}, "lpips_note",
-    "gt_without_render"}``. Means are plain averages of the per-image values (PSNR: of the dB values; ``inf`` if
-    any image is identical); ``mean["lpips"]`` is ``None`` when LPIPS is unavailable, and ``lpips_note`` (from
-    :func:`lpips_status`, checked once) says why.
+    "psnr_db", "ssim", "lpips", "st_lpips"[, "exposure"]}], "mean": {"psnr_db", "ssim", "lpips", "st_lpips"},
+    "lpips_note", "st_lpips_note", "gt_without_render"}``. Means are plain averages of the per-image values (PSNR:
+    of the dB values; ``inf`` if any image is identical); ``mean["lpips"]`` / ``mean["st_lpips"]`` are ``None``
+    when LPIPS / ST-LPIPS (AlexNet, :mod:`blurbench.evaluation.stlpips`) is unavailable, and ``lpips_note`` /
+    ``st_lpips_note`` (from :func:`lpips_status` / ``stlpips_status``, checked once) say why.
     """
     renders_dir, gt_dir = Path(renders_dir), Path(gt_dir)
     renders = _by_stem(renders_dir, "renders")
@@ -336,6 +352,7 @@ def evaluate_folders(renders_dir: str | Path, gt_dir: str | Path, exposure_compe
                     _listing(gt_only))
 
     lpips_ok, lpips_note = lpips_status(lpips_net)
+    st_ok, st_note = stlpips_status("alex")
     rows = []
     for n in wanted:
         rp, gp = renders[n], gts[n]
@@ -344,12 +361,17 @@ def evaluate_folders(renders_dir: str | Path, gt_dir: str | Path, exposure_compe
             raise DataFormatError(rp, f"rendering is {pred.shape[1]}x{pred.shape[0]} but its ground truth {gp} is "
                                       f"{gt.shape[1]}x{gt.shape[0]}", expected="the same size as the ground truth")
         m = evaluate_pair(pred, gt, exposure_compensation=exposure_compensation, compute_lpips=lpips_ok,
-                          lpips_net=lpips_net, device=device)
+                          lpips_net=lpips_net, compute_st_lpips=st_ok, device=device)
+        m.setdefault("st_lpips", None)
         rows.append({"name": n, "render": str(rp), "gt": str(gp), **m})
 
     def mean(key: str) -> float | None:
         vals = [r[key] for r in rows]
         return None if any(v is None for v in vals) else float(np.mean(vals))
+
+    if st_ok and mean("st_lpips") is None:
+        small = [r["name"] for r in rows if r["st_lpips"] is None]
+        st_note = f"ST-LPIPS unavailable: image(s) smaller than the network's minimum size: {_listing(small)}"
 
     return {
         "renders_dir": str(renders_dir),
@@ -357,7 +379,9 @@ def evaluate_folders(renders_dir: str | Path, gt_dir: str | Path, exposure_compe
         "exposure_compensation": bool(exposure_compensation),
         "count": len(rows),
         "rows": rows,
-        "mean": {"psnr_db": mean("psnr_db"), "ssim": mean("ssim"), "lpips": mean("lpips")},
+        "mean": {"psnr_db": mean("psnr_db"), "ssim": mean("ssim"), "lpips": mean("lpips"),
+                 "st_lpips": mean("st_lpips")},
         "lpips_note": lpips_note,
+        "st_lpips_note": st_note,
         "gt_without_render": gt_only,
     }

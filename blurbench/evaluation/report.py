@@ -177,8 +177,8 @@ def leaderboard_markdown(entries: list[Entry], title: str = "blurbench leaderboa
         if not rows:
             continue
         lines += [f"## Renderings — {DATA_KIND_TITLES[kind]}", "",
-                  "| entry | source | views | images | PSNR (dB) | SSIM | LPIPS | exposure compensation |",
-                  "|---|---|---|---:|---:|---:|---:|---|"]
+                  "| entry | source | views | images | PSNR (dB) | SSIM | LPIPS | ST-LPIPS | exposure compensation |",
+                  "|---|---|---|---:|---:|---:|---:|---:|---|"]
 
         def psnr_of(e):
             h = e.metrics.get("heldout") or {}
@@ -191,11 +191,13 @@ def leaderboard_markdown(entries: list[Entry], title: str = "blurbench leaderboa
             if h.get("psnr_db") is not None:
                 lines.append(f"| {e.name} | {entry_source(e)} | held-out | {h.get('count', '—')} | "
                              f"{_fmt(h['psnr_db'], 2)} | {_fmt(h.get('ssim'))} | {_fmt(h.get('lpips'))} | "
+                             f"{_fmt(h.get('st_lpips'))} | "
                              f"per-image affine (raw: {_fmt(h.get('psnr_raw_db'), 2)} dB) |")
             if m.get("psnr_db") is not None:
                 views = "keyframes (trained on)" if entry_source(e) == "blurbench slam" else "all frames"
                 lines.append(f"| {e.name} | {entry_source(e)} | {views} | {c.get('count', '—')} | "
                              f"{_fmt(m['psnr_db'], 2)} | {_fmt(m.get('ssim'))} | {_fmt(m.get('lpips'))} | "
+                             f"{_fmt(m.get('st_lpips'))} | "
                              f"{c.get('exposure_compensation', '—')} |")
         lines.append("")
     rankings = [e for e in entries if e.metrics.get("kind") == "ranking"]

@@ -72,7 +72,7 @@ def evaluate(est_path: str | Path | None, gt_path: str | Path | None, cfg: EvalC
 
     ``keyframes``: a file whose first column lists keyframe timestamps (seconds); the ATE of those poses alone
     is reported beside the full-trajectory figures (``keyframes`` block). ``renders`` / ``gt_images``: folders
-    of rendered and ground-truth images matched by file name, scored with PSNR, SSIM and LPIPS.
+    of rendered and ground-truth images matched by file name, scored with PSNR, SSIM, LPIPS and ST-LPIPS.
     """
     cfg = cfg or EvalConfig()
     if (est_path is None) != (gt_path is None):
@@ -108,7 +108,7 @@ def evaluate(est_path: str | Path | None, gt_path: str | Path | None, cfg: EvalC
             out["keyframes"] = kf.metrics()
             contract["keyframes"] = {"file": str(keyframes), "poses": kf.num_associated}
     out["renders"] = None
-    for k in ("psnr_db", "ssim", "lpips"):
+    for k in ("psnr_db", "ssim", "lpips", "st_lpips"):
         out[k] = None
     if renders is not None:
         from .images import evaluate_folders
@@ -119,12 +119,17 @@ def evaluate(est_path: str | Path | None, gt_path: str | Path | None, cfg: EvalC
         out["renders"] = img
         out["psnr_db"], out["ssim"], out["lpips"] = (img["mean"].get("psnr_db"), img["mean"].get("ssim"),
                                                      img["mean"].get("lpips"))
+        out["st_lpips"] = img["mean"].get("st_lpips")
         contract["images"] = {"count": img["count"], "psnr": "masked to valid ground truth (all pixels here), "
                                                              "sRGB values in [0, 1]",
                               "ssim": "scikit-image structural_similarity: Gaussian window sigma 1.5, population "
                                       "moments, border of 5 px cropped",
                               "lpips": "AlexNet, inputs in [0, 1] mapped to [-1, 1]" if img["mean"].get("lpips")
                               is not None else f"unavailable: {img.get('lpips_note')}",
+                              "st_lpips": ("shift-tolerant LPIPS (Ghildyal & Liu 2022), AlexNet, weights of "
+                                           "stlpips-pytorch, inputs in [0, 1] mapped to [-1, 1]"
+                                           if img["mean"].get("st_lpips") is not None
+                                           else f"unavailable: {img.get('st_lpips_note')}"),
                               "exposure_compensation": ("per-image affine gt = a*render + b per channel"
                                                         if cfg.exposure_compensation else "none")}
     out["kind"] = "+".join(k for k, v in (("trajectory", est_path), ("renders", renders)) if v is not None)
@@ -218,4 +223,8 @@ def format_table(result: dict[str, Any]) -> str:
         note = result["renders"].get("lpips_note")
         if result["lpips"] is None and note:
             lines.append(f"  {note}" if note.startswith("LPIPS") else f"  LPIPS unavailable: {note}")
+        lines.append(f"{'ST-LPIPS':<22}{f(result.get('st_lpips')):>14}")
+        note = result["renders"].get("st_lpips_note")
+        if result.get("st_lpips") is None and note:
+            lines.append(f"  {note}" if note.startswith("ST-LPIPS") else f"  ST-LPIPS unavailable: {note}")
     return "\n".join(lines)

@@ -14,11 +14,44 @@ the Gaussian map (:mod:`blurbench.slam.gaussians`), the mapper (:mod:`blurbench.
 - :meth:`MapBackend.restore_keyframe` — a checkpointed keyframe back into the graph and the loop detector.
 
 Methods that look at the frames take ``records`` (the run's :class:`~blurbench.slam.records.FrameRecord` list).
+
+**Sequential and parallel mode** (``SlamConfig.mode``). Sequentially, the front end calls :meth:`MapBackend.insert`
+itself and a frame waits for the mapping its keyframe sets off. In parallel mode a :class:`BackendWorker` runs the
+back end in its own thread, fed by a bounded queue of :class:`KeyframeJob`; the front end goes on at frame rate.
+
+The synchronisation rule (parallel mode):
+
+- the worker thread is the only one that touches the :class:`MapBackend` (keyframe poses, map, mapper, pose graph,
+  loop detector) while the worker runs; the main thread touches it again only after :meth:`BackendWorker.drain`
+  (checkpoints, the final refinement, the outputs);
+- the front end reads the back end only through a :class:`MapSnapshot`: after every keyframe job (insertion, window
+  mapping, loop closure, global adjustment — one job, never half of one) the worker publishes copies of every
+  keyframe pose, the map size and (``refine_with_map`` only) a clone of the map's tensors, by one reference
+  assignment under a lock; the front end takes the newest snapshot once per frame
+  (:meth:`BackendWorker.begin_frame`) and uses that one for the whole frame, so it never sees a half-updated map
+  or pose graph, nor two states within a frame;
+- keyframes the front end made but the worker has not yet published keep the pose the front end made them at
+  while the previous keyframe has not moved since (compared exactly); once it has, they are chained onto it with
+  the relative pose the front end measured (``T_prev_kf_kf``: the keyframe tracked against the previous one). The
+  worker inserts a keyframe by the same rule, so loop corrections and pose refinement carry the not-yet-mapped
+  keyframes along (as they carry non-keyframes, which are stored relative to their keyframe), and where nothing
+  moves the front end sees the very poses the sequential loop sees (the two modes then write the same trajectory);
+- what the back end reads of the front end travels in the job and is not shared: the records up to the keyframe
+  (a copy of the list), the router's threshold at the keyframe (the threshold policy's history is the front
+  end's), the keyframe's frame (read-only once built).
+
+Errors in the worker reach the main thread: the next :meth:`BackendWorker.check` (every frame, every submit, while
+draining) raises the worker's exception. The native raster kernel is a pybind11 function that does not release the
+GIL, so while it runs the front end's Python waits (torch's own kernels release it).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import queue
+import threading
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -68,6 +101,8 @@ class MapBackend:
         self.last_global_map_kf = -(10 ** 9)  # keyframe id of the last map adjustment over all keyframes
         self.graph = None
         self.loop_detector = None
+        self.threshold: float | None = None
+        """Parallel mode: the router's threshold at the keyframe being inserted (None: ask the router)."""
         self.reset_global()
 
     def reset_global(self) -> None:
@@ -198,7 +233,7 @@ class MapBackend:
         difference of the neighbouring frames' poses. Returns how many changed."""
         if self.cfg.blur_handling != "detector" or self.detector is None:
             return 0
-        thr = self.router.policy.threshold(self.detector)
+        thr = self.threshold if self.threshold is not None else self.router.policy.threshold(self.detector)
         changed = 0
         kf_rec = {r.ref_kf: r.index for r in records if r.keyframe}
         for kf in self.keyframes:
@@ -224,3 +259,233 @@ class MapBackend:
         if changed:
             log.info("%d keyframe(s) re-judged blurry: mapped through their blur model from now on", changed)
         return changed
+
+
+# -------------------------------------------------------------------------------------------------- parallel mode
+MAX_QUEUE = 4
+"""Keyframe jobs the front end may run ahead of the back end before it waits (bounds the map's lag)."""
+
+
+@dataclass(frozen=True)
+class MapSnapshot:
+    """What the front end sees of the back end: the state after a whole keyframe job."""
+
+    version: int
+    poses: tuple[np.ndarray, ...]
+    """Every inserted keyframe's ``T_wc`` (copies)."""
+    n_gaussians: int
+    render_args: tuple[torch.Tensor, ...] | None
+    """A clone of the map's tensors (``refine_with_map`` only)."""
+
+
+@dataclass
+class KeyframeJob:
+    """One keyframe for the worker, with everything it reads of the front end."""
+
+    kf: Keyframe
+    fr: SlamFrame
+    inp: KeyframeInput
+    info: np.ndarray | None
+    T_prev_kf_kf: np.ndarray
+    """The keyframe's pose relative to the previous keyframe as the front end tracked it (kf 0: its world pose)."""
+    T_wc_prev_kf: np.ndarray | None
+    """The front end's pose of the previous keyframe when it tracked this one (None for kf 0)."""
+    records: list[FrameRecord]
+    threshold: float | None
+
+
+class BackendWorker:
+    """The :class:`MapBackend` in its own thread (parallel mode); see the module docstring for the rule."""
+
+    def __init__(self, backend: MapBackend, threads: int | None = None, max_queue: int = MAX_QUEUE):
+        self.backend = backend
+        self.threads = threads
+        self.max_queue = max_queue
+        self._lock = threading.Lock()
+        self._cv = threading.Condition()
+        self._thread: threading.Thread | None = None
+        self._queue: queue.Queue | None = None
+        self._abandon = threading.Event()
+        self._error: BaseException | None = None
+        self._submitted = 0
+        self._done = 0
+        self.reset_from_backend()
+
+    # ------------------------------------------------------------------------------------------ both threads
+    def reset_from_backend(self) -> None:
+        """The front end's view from the back end as it is (a new or a resumed run; the worker not running)."""
+        b = self.backend
+        self._issued: list[Keyframe] = list(b.keyframes)
+        self.kf_frames: dict[int, SlamFrame] = dict(b.kf_frames)
+        self._rel = [kf.T_wc.copy() if i == 0 else invert_T(b.keyframes[i - 1].T_wc) @ kf.T_wc
+                     for i, kf in enumerate(b.keyframes)]
+        self._made: list[tuple[np.ndarray, np.ndarray | None]] = [(kf.T_wc.copy(), None) for kf in b.keyframes]
+        """Per keyframe: its pose as the front end made it and the front end's pose of the previous keyframe then."""
+        self._version = 0
+        self._snapshot = self._make_snapshot()
+        self._view_key: tuple[int, int] | None = None
+        self.begin_frame()
+
+    def _make_snapshot(self) -> MapSnapshot:
+        b = self.backend
+        args = None
+        if self.backend.cfg.refine_with_map and len(b.gmap):
+            args = tuple(t.detach().clone() for t in b.gmap.render_args())
+        self._version += 1
+        return MapSnapshot(self._version, tuple(kf.T_wc.copy() for kf in b.keyframes), len(b.gmap), args)
+
+    # ------------------------------------------------------------------------------------------ the front end
+    def start(self) -> None:
+        self._queue = queue.Queue(maxsize=self.max_queue)
+        self._thread = threading.Thread(target=self._run, name="blurbench-map-backend", daemon=True)
+        self._thread.start()
+
+    def check(self) -> None:
+        """Raise the worker's exception, if it had one."""
+        if self._error is not None:
+            err = self._error
+            if not getattr(err, "_blurbench_noted", False):
+                err.add_note("(raised in the map back end worker thread, SlamConfig.mode=parallel)")
+                err._blurbench_noted = True  # type: ignore[attr-defined]
+            raise err
+        if self._thread is not None and not self._thread.is_alive() and self._done < self._submitted:
+            raise RuntimeError("the map back end worker stopped with keyframes still queued")
+
+    def begin_frame(self) -> None:
+        """Take the newest snapshot for this frame (poses of every keyframe made so far, the map)."""
+        with self._lock:
+            snap = self._snapshot
+        self._snap = snap
+        key = (snap.version, len(self._issued))
+        if key == self._view_key:
+            return
+        poses = list(snap.poses)
+        for j in range(len(poses), len(self._issued)):  # made, not yet mapped: the worker's rule (_insert)
+            T_made, T_prev_then = self._made[j]
+            moved = j > 0 and not np.array_equal(poses[j - 1], T_prev_then)
+            poses.append(poses[j - 1] @ self._rel[j] if moved else T_made)
+        self._poses = poses
+        self._views: dict[int, Keyframe] = {}
+        self._view_key = key
+
+    def keyframe(self, kf_id: int) -> Keyframe:
+        """Keyframe ``kf_id`` at the front end's pose of it (a shallow copy: the worker refines the original)."""
+        v = self._views.get(kf_id)
+        if v is None:
+            v = self._views[kf_id] = dataclasses.replace(self._issued[kf_id], T_wc=self._poses[kf_id])
+        return v
+
+    @property
+    def num_keyframes(self) -> int:
+        """Keyframes the front end has made (mapped or queued)."""
+        return len(self._issued)
+
+    @property
+    def pending(self) -> int:
+        return self._submitted - self._done
+
+    def pose_of(self, rec: FrameRecord) -> np.ndarray:
+        return self._poses[rec.ref_kf] @ rec.T_kf_frame if self._poses else rec.T_kf_frame
+
+    def map_size(self) -> int:
+        return self._snap.n_gaussians
+
+    def render(self, T_wc: np.ndarray):
+        """The snapshot's map at ``T_wc``."""
+        from ..raster import rasterize
+
+        c = self.backend.cfg
+        T_cw = torch.as_tensor(invert_T(T_wc), dtype=torch.float32, device=self.backend.device)
+        with torch.no_grad():
+            return rasterize(*self._snap.render_args, T_cw, self.backend.Kt, c.width, c.height,
+                             near=c.mapping.near, far=c.mapping.far)
+
+    def submit(self, kf: Keyframe, fr: SlamFrame, inp: KeyframeInput, info: np.ndarray | None,
+               T_prev_kf_kf: np.ndarray, records: list[FrameRecord], threshold: float | None) -> Keyframe:
+        """Queue keyframe ``kf`` (id: :attr:`num_keyframes`); waits while the queue is full."""
+        self.check()
+        assert kf.kf_id == len(self._issued)
+        made = kf.T_wc.copy()  # before the worker can have it
+        prev = self._poses[kf.kf_id - 1].copy() if kf.kf_id > 0 else None
+        job = KeyframeJob(kf, fr, inp, info, np.asarray(T_prev_kf_kf, dtype=np.float64).copy(), prev,
+                          list(records), threshold)
+        while True:
+            try:
+                self._queue.put(job, timeout=0.05)
+                break
+            except queue.Full:
+                self.check()
+        with self._cv:
+            self._submitted += 1
+        self._issued.append(kf)
+        self.kf_frames[kf.kf_id] = fr
+        self._rel.append(job.T_prev_kf_kf)
+        self._made.append((made, prev))
+        return kf
+
+    def drain(self) -> None:
+        """Wait until every queued keyframe is mapped (raises the worker's exception)."""
+        while True:
+            self.check()
+            with self._cv:
+                if self._done >= self._submitted:
+                    break
+                self._cv.wait(timeout=0.05)
+        self.check()
+        self.begin_frame()
+
+    def close(self, abandon: bool = False, timeout: float | None = None) -> None:
+        """Stop the worker: after the queued keyframes, or (``abandon``) after the one it is mapping."""
+        if self._thread is None:
+            return
+        if abandon:
+            self._abandon.set()
+            while True:  # empty the queue so the sentinel fits
+                try:
+                    self._queue.get_nowait()
+                    with self._cv:
+                        self._done += 1
+                except queue.Empty:
+                    break
+        while self._thread.is_alive():
+            try:
+                self._queue.put(None, timeout=0.05)
+                break
+            except queue.Full:
+                pass
+        self._thread.join(timeout)
+        if not self._thread.is_alive():
+            self._thread = None
+
+    # ------------------------------------------------------------------------------------------ the worker
+    def _run(self) -> None:
+        if self.threads:
+            torch.set_num_threads(int(self.threads))  # OpenMP: this thread's count only
+        while True:
+            job = self._queue.get()
+            if job is None:
+                return
+            try:
+                if self._error is None and not self._abandon.is_set():
+                    self._insert(job)
+            except BaseException as e:  # noqa: BLE001 -- handed to the main thread by check()
+                self._error = e
+            finally:
+                with self._cv:
+                    self._done += 1
+                    self._cv.notify_all()
+
+    def _insert(self, job: KeyframeJob) -> None:
+        b = self.backend
+        kf = job.kf
+        if kf.kf_id > 0 and not np.array_equal(b.keyframes[kf.kf_id - 1].T_wc, job.T_wc_prev_kf):
+            # the previous keyframe moved since the front end tracked this one: carry it along
+            kf.T_wc = b.keyframes[kf.kf_id - 1].T_wc @ job.T_prev_kf_kf
+        b.threshold = job.threshold
+        try:
+            b.insert(kf, job.fr, job.inp, job.info, job.records)
+        finally:
+            b.threshold = None
+        snap = self._make_snapshot()
+        with self._lock:
+            self._snapshot = snap

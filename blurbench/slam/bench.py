@@ -121,6 +121,8 @@ KITCHEN_ROWS = (
     _ours("poses through the map", "keyframe poses refined through the map", **{"mapping.optimize_poses": True}),
     _ours("tracked on deblurred", "deblurred frames tracked on the deblurrer's output", track_on="deblurred"),
     _ours("frame-to-model", "every pose refined against a render of the map", refine_with_map=True),
+    _ours("parallel", "--mode parallel: the map back end in its own worker thread, the front end at frame rate",
+          mode="parallel"),
     Row("opencv", "opencv", {}, "blurred", "cv2.Odometry RGB-D, chained frame to frame"),
 )
 DEMO_ROWS = (

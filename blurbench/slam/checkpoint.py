@@ -58,6 +58,7 @@ def save_checkpoint(system) -> None:
         "edges": [(e.i, e.j, e.T_i_j, e.information, e.kind) for e in b.graph.edges],
         "stage_s": system.sw.totals, "mapping_iterations": b.mapper.iterations_done,
         "mapper_rng": b.mapper.rng.getstate(),
+        "mapper_torch_rng": b.mapper.torch_gen.get_state(),
         "torch_rng": torch.get_rng_state(),
         "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
         "router": system.router.state_dict() if hasattr(system.router, "state_dict") else None,
@@ -93,6 +94,7 @@ def load_checkpoint(system) -> None:
     b.loops = state["loops"]
     b.mapper.iterations_done = int(state["mapping_iterations"])
     b.mapper.rng.setstate(state["mapper_rng"])
+    b.mapper.torch_gen.set_state(state["mapper_torch_rng"])
     b.last_global_map_kf = int(state["last_global_map_kf"])
     if state.get("router") is not None and hasattr(system.router, "load_state_dict"):
         system.router.load_state_dict(state["router"])

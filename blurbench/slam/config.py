@@ -24,6 +24,8 @@ BLUR_HANDLING = ("detector", "off", "all")
 DEBLURRED_TARGETS = ("deblurred", "blur_model")
 TRACK_ON = ("observed", "deblurred")
 FAILED_POSES = ("tracked", "predicted")
+SLAM_MODES = ("sequential", "parallel")
+"""How the front end and the map back end share the run (:mod:`blurbench.slam.backend`)."""
 KERNELS = ("huber", "student_t")
 """Robust kernels of the tracker (:func:`blurbench.slam.tracking.robust_weights`)."""
 LOOP_BACKENDS = ("auto", "pycolmap", "opencv")
@@ -505,6 +507,13 @@ class SlamConfig:
     stride: int = _f(1, "use every stride-th frame")
     device: str = _f("cpu", "torch device (cpu, cuda, cuda:0, ...)")
     threads: int | None = _f(None, "torch CPU threads (unset: torch's default)")
+    mode: str = _f("sequential", "sequential: a frame waits for the mapping its keyframe sets off (one loop); "
+                                 "parallel: the map back end (keyframe insertion, window mapping, loops, global "
+                                 "adjustment) runs in its own worker thread fed by a queue of keyframes while the "
+                                 "front end tracks at frame rate (see blurbench.slam.backend)", choices=SLAM_MODES)
+    parallel_threads: int | None = _f(None, "mode=parallel: torch CPU threads of each side (the front end and the "
+                                            "back end worker each get this many; torch's OpenMP thread count is "
+                                            "per thread); unset: threads for both")
     seed: int = _f(0, "random seed (mapping frame sampling, densification)")
     exposure_fraction: float | None = _f(None, "exposure as a fraction of the camera's frame interval (the median "
                                                "timestamp step, whatever the stride) for blur kernels and virtual "
@@ -606,6 +615,10 @@ class SlamConfig:
             raise ConfigError(f"deblurred_target must be deblurred or blur_model, got {self.deblurred_target!r}")
         if self.track_on not in TRACK_ON:
             raise ConfigError(f"track_on must be deblurred or observed, got {self.track_on!r}")
+        if self.mode not in SLAM_MODES:
+            raise ConfigError(f"mode must be sequential or parallel, got {self.mode!r}")
+        if self.parallel_threads is not None and self.parallel_threads < 1:
+            raise ConfigError("parallel_threads must be at least 1")
         if self.stride < 1:
             raise ConfigError("stride must be >= 1")
         if self.failed_pose not in FAILED_POSES:

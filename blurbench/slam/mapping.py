@@ -141,7 +141,10 @@ class Mapper:
         self.cfg = cfg
         self.K = K
         self.width, self.height = int(width), int(height)
-        self.rng = random.Random(cfg.seed)
+        self.rng = random.Random(cfg.seed)  # the window keyframe drawn per iteration
+        # densification's split offsets: a generator of its own (CPU, moved to the map's device), never torch's
+        # global one, which a fresh process seeds at random: two runs of one configuration give one map
+        self.torch_gen = torch.Generator().manual_seed(int(cfg.seed))
         self.iterations_done = 0
 
     def class_weight(self, frame_class: str) -> float:
@@ -289,7 +292,8 @@ class Mapper:
             s = torch.exp(p["log_scales"][split])
             kids = []
             for _ in range(2):
-                off = (R @ (torch.randn_like(s) * s)[..., None])[..., 0]
+                noise = torch.randn(s.shape, generator=self.torch_gen, dtype=s.dtype).to(s.device)
+                off = (R @ (noise * s)[..., None])[..., 0]
                 kids.append(p["means"][split] + off)
             p["log_scales"][split] -= float(np.log(1.6))
             p["means"][split] = kids[0]

@@ -2,7 +2,9 @@
 
 ``trajectory.txt`` (every frame, TUM), ``keyframes.txt``, ``map.ply``, ``frames.csv`` (one
 :class:`~blurbench.slam.records.FrameRecord` a row), ``renders/`` + ``renders_gt/`` (keyframes) and
-``renders_heldout/`` + ``renders_heldout_gt/`` (held-out views at their estimated poses), ``metrics.json``
+``renders_heldout/`` + ``renders_heldout_gt/`` (held-out views at their estimated poses), ``posegraph.json`` +
+``keyframe_images/`` (:func:`write_posegraph`: the camera, keyframes and pose-graph edges that
+:mod:`blurbench.slam.export` turns into COLMAP and g2o files), ``metrics.json``
 (:func:`blurbench.evaluation.run.evaluate`, when there is a ground truth) and ``runtime.json``.
 
 :class:`RunOutputs` (``RunOutputs(out, cfg, seq, indices, loader, device)``) writes them from the run's
@@ -28,6 +30,7 @@ from .. import __version__
 from ..io import write_image, write_json_atomic, write_text_atomic
 from ..native import kernel_status as native_kernel_status
 from .config import SlamConfig
+from .export import POSEGRAPH_SCHEMA
 from .keyframes import is_heldout
 from .records import FrameRecord
 
@@ -40,6 +43,29 @@ def trajectory(backend, records: list[FrameRecord]) -> tuple[np.ndarray, np.ndar
     """Timestamps ``[N]`` and poses ``[N, 4, 4]`` of every processed frame (through their keyframes)."""
     ts = np.array([r.timestamp_s for r in records])
     return ts, np.stack([backend.pose_of(r) for r in records])
+
+
+def write_posegraph(out: Path, backend, K: np.ndarray, width: int, height: int) -> None:
+    """``posegraph.json`` and ``keyframe_images/<kf>.png``: the pinhole camera at the processing size (``K``,
+    ``width x height``, undistorted), one node per keyframe (id, frame index, timestamp, input name, its image, final
+    ``T_wc``) and every pose-graph edge (``i``, ``j``, kind, ``T_i_j``, information over ``(ρ, ω)``, see
+    :mod:`blurbench.slam.posegraph`); the images are the keyframes' input frames at the processing size."""
+    nodes = []
+    for kf in backend.keyframes:
+        fr = backend.kf_frames.get(kf.kf_id)
+        image = None
+        if fr is not None:
+            image = f"keyframe_images/{kf.kf_id:05d}.png"
+            write_image(out / image, fr.rgb)
+        nodes.append({"id": kf.kf_id, "frame_index": kf.frame_index, "timestamp_s": kf.timestamp_s,
+                      "name": None if fr is None else fr.name, "image": image, "T_wc": np.asarray(kf.T_wc).tolist()})
+    edges = [{"i": e.i, "j": e.j, "kind": e.kind, "T_i_j": np.asarray(e.T_i_j).tolist(),
+              "information": np.asarray(e.information).tolist()} for e in backend.graph.edges]
+    write_json_atomic(out / "posegraph.json", {
+        "schema": POSEGRAPH_SCHEMA,  # the reader, blurbench.slam.export.load_run_graph, owns the format
+        "camera": {"model": "PINHOLE", "width": int(width), "height": int(height), "fx": float(K[0, 0]),
+                   "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2])},
+        "information_order": "rho_omega", "nodes": nodes, "edges": edges})
 
 
 def frames_csv(records: list[FrameRecord]) -> str:
@@ -83,6 +109,7 @@ class RunOutputs:
         kts = np.array([kf.timestamp_s for kf in backend.keyframes])
         write_tum_trajectory(out / "keyframes.txt", kts, np.stack([kf.T_wc for kf in backend.keyframes]))
         backend.gmap.write_ply(out / "map.ply")
+        write_posegraph(out, backend, self.loader.K, self.cfg.width, self.cfg.height)
         write_text_atomic(out / "frames.csv", frames_csv(records))
         renders = None
         if self.cfg.write_renders:

@@ -22,6 +22,10 @@ Per frame ``t`` (processing resolution, :class:`~blurbench.slam.frames.FrameLoad
    pose graph, move every keyframe's Gaussians with its correction and adjust the map over all keyframes (also
    every ``global_every`` keyframes); a final refinement pass ends the run.
 
+``mode=parallel`` runs stage 5 in its own worker thread (:class:`~blurbench.slam.backend.BackendWorker`, fed by a
+queue of keyframes; the rule of what the front end reads of it is in :mod:`blurbench.slam.backend`); checkpoints,
+the final refinement and the outputs wait for its queue to drain.
+
 Outputs (:mod:`blurbench.slam.outputs`) and checkpoints (:mod:`blurbench.slam.checkpoint`, ``--resume``) have their
 own modules; :mod:`blurbench.slam.records` holds :class:`FrameRecord`.
 
@@ -43,7 +47,7 @@ import torch
 from ..config import write_config
 from ..errors import ConfigError
 from ..geometry import invert_T
-from .backend import MapBackend
+from .backend import BackendWorker, MapBackend
 from .checkpoint import CHECKPOINT, CHECKPOINT_SCHEMA, load_checkpoint, save_checkpoint  # noqa: F401
 from .config import SlamConfig
 from .frames import FrameLoader
@@ -154,7 +158,12 @@ class SlamSystem:
         self.sw = Stopwatch()
         self.backend = MapBackend(cfg, self.K, self.Kt, self.device, self.sw, self.prior, self.router,
                                   self.detector)
-        self.tracker = Tracker(cfg, self.K, self.device, self.backend.render, lambda: len(self.backend.gmap))
+        self.worker: BackendWorker | None = None
+        if cfg.mode == "parallel":
+            self.worker = BackendWorker(self.backend, cfg.parallel_threads or cfg.threads)
+            self.tracker = Tracker(cfg, self.K, self.device, self.worker.render, self.worker.map_size)
+        else:
+            self.tracker = Tracker(cfg, self.K, self.device, self.backend.render, lambda: len(self.backend.gmap))
         self.policy = KeyframePolicy(cfg, self.K)
         self.outputs = RunOutputs(self.out, cfg, seq, idx, self.loader, self.device)
         self.records: list[FrameRecord] = []
@@ -187,7 +196,22 @@ class SlamSystem:
         return self.prior.exposure_fraction
 
     def pose_of(self, rec: FrameRecord) -> np.ndarray:
-        return self.backend.pose_of(rec)
+        """The front end's pose of a frame (parallel mode: through this frame's snapshot of the back end)."""
+        return self.backend.pose_of(rec) if self.worker is None else self.worker.pose_of(rec)
+
+    def _last_keyframe(self):
+        """The last keyframe and its frame, as the front end tracks against them."""
+        if self.worker is None:
+            kf = self.backend.keyframes[-1]
+            return kf, self.backend.kf_frames[kf.kf_id]
+        w = self.worker
+        kf = w.keyframe(w.num_keyframes - 1)
+        return kf, w.kf_frames[kf.kf_id]
+
+    @property
+    def num_keyframes(self) -> int:
+        """Keyframes made so far (parallel mode: mapped or still queued)."""
+        return len(self.backend.keyframes) if self.worker is None else self.worker.num_keyframes
 
     def is_heldout(self, k: int) -> bool:
         """Frame ``k`` (position in the processed frames) is held out of mapping (``heldout_every``)."""
@@ -205,12 +229,14 @@ class SlamSystem:
         stage: dict[str, float] = {}
         frame = self.seq[self.indices[k]]
         fr = self.loader.load(frame, self.indices[k])
+        if self.worker is not None:
+            self.worker.check()
+            self.worker.begin_frame()  # one snapshot of the back end for the whole frame
         if not self.records:
             return self._first_frame(k, frame, fr, t0)
-        b = self.backend
         # 1. motion prior
-        T_pred = self.prior.predict([(r.index, b.pose_of(r)) for r in self.records[-2:]], k)
-        T_prev = b.pose_of(self.records[-1])
+        T_pred = self.prior.predict([(r.index, self.pose_of(r)) for r in self.records[-2:]], k)
+        T_prev = self.pose_of(self.records[-1])
         dt = self.prior.interval(self.records[-1].index, k)  # seconds since the previous processed frame
         # 2. route (the detector's half)
         ts = time.perf_counter()
@@ -228,9 +254,9 @@ class SlamSystem:
             if dec.frame_class == PENDING:
                 fraction = self.prior.exposure_fraction
                 if self.cfg.blur_aware_tracking and track_ok:
-                    kf = b.keyframes[-1]
+                    kf, kfr = self._last_keyframe()
                     T_wc, res, fraction = self.tracker.track_blur_aware(
-                        cur, T_wc, res, T_prev, dt, kf, b.kf_frames[kf.kf_id], self.prior.frame_period_s)
+                        cur, T_wc, res, T_prev, dt, kf, kfr, self.prior.frame_period_s)
         stage["track"] = time.perf_counter() - ts
         ex = self.prior.exposure(T_wc, T_prev, dt, fraction)
         # 2'. route (the deblurring half, with the exposure of the tracked pose), 3'. track the deblurred image
@@ -247,13 +273,13 @@ class SlamSystem:
         self.sw.add("track", stage["track"])
         self.sw.add("route", stage["route"])
         # 4. keyframe policy, 5. map back end
-        last_kf = b.keyframes[-1]
+        last_kf, _ = self._last_keyframe()
         T_kf_cur = invert_T(last_kf.T_wc) @ T_wc
         is_kf = self.policy.decide(fr, k, T_kf_cur, dec.frame_class, last_kf.frame_index)
         ts = time.perf_counter()
         if is_kf:
             inp = keyframe_input(dec, invert_T(ex.T_c_start_c_mid), invert_T(ex.T_c_end_c_mid))
-            kf = self._add_keyframe(fr, T_wc, inp, None if res is None else res.information)
+            kf = self._add_keyframe(fr, T_wc, inp, None if res is None else res.information, T_kf_cur)
             ref, T_rel = kf.kf_id, np.eye(4)
         else:
             ref, T_rel = last_kf.kf_id, T_kf_cur
@@ -273,7 +299,7 @@ class SlamSystem:
         T0 = frame.T_wc if frame.T_wc is not None else np.eye(4)
         T0 = np.asarray(T0, dtype=np.float64)
         dec = self.router.route(fr.rgb, None, fr.depth_m, first=True)
-        kf = self._add_keyframe(fr, T0, keyframe_input(dec, np.eye(4), np.eye(4), first=True), None)
+        kf = self._add_keyframe(fr, T0, keyframe_input(dec, np.eye(4), np.eye(4), first=True), None, T0)
         return FrameRecord(
             index=k, timestamp_s=fr.timestamp_s, name=fr.name, detector_score=dec.score, sharpness=dec.sharpness,
             threshold=dec.threshold, frame_class=dec.frame_class, laplacian_ratio=dec.laplacian_ratio,
@@ -282,17 +308,23 @@ class SlamSystem:
 
     def _track(self, fr, image: np.ndarray, T_pred: np.ndarray, two_stage: bool = True):
         """:meth:`Tracker.track <blurbench.slam.tracker.Tracker.track>` against the last keyframe."""
-        kf = self.backend.keyframes[-1]
+        kf, kfr = self._last_keyframe()
 
         def last() -> tuple[np.ndarray, bool]:
-            return self.backend.pose_of(self.records[-1]), self.records[-1].keyframe
+            return self.pose_of(self.records[-1]), self.records[-1].keyframe
 
-        return self.tracker.track(fr, image, T_pred, kf, self.backend.kf_frames[kf.kf_id], len(self.records), last,
-                                  two_stage)
+        return self.tracker.track(fr, image, T_pred, kf, kfr, len(self.records), last, two_stage)
 
-    def _add_keyframe(self, fr, T_wc: np.ndarray, inp, info):
-        kf = build_keyframe(len(self.backend.keyframes), fr, T_wc, inp, self.cfg, self.device)
-        return self.backend.insert(kf, fr, inp, info, self.records)
+    def _add_keyframe(self, fr, T_wc: np.ndarray, inp, info, T_prev_kf_kf: np.ndarray):
+        """A new keyframe at ``T_wc`` (``T_prev_kf_kf``: relative to the last keyframe; the first: its world pose):
+        mapped now (sequential) or queued for the back end worker (parallel)."""
+        kf = build_keyframe(self.num_keyframes, fr, T_wc, inp, self.cfg, self.device)
+        if self.worker is None:
+            return self.backend.insert(kf, fr, inp, info, self.records)
+        thr = None
+        if self.cfg.blur_handling == "detector" and self.detector is not None:
+            thr = self.router.policy.threshold(self.detector)
+        return self.worker.submit(kf, fr, inp, info, T_prev_kf_kf, self.records, thr)
 
     # ------------------------------------------------------------------------------------------ the run
     def run(self, resume: bool = False) -> SlamResult:
@@ -310,7 +342,14 @@ class SlamSystem:
                                                                 "sequence_format": self.seq.format})
         interrupted = False
         t_start = time.perf_counter() - self.wall_s
-        last_ckpt_kfs = len(self.keyframes)
+        w = self.worker
+        main_threads = torch.get_num_threads()
+        if w is not None:
+            w.reset_from_backend()
+            if self.cfg.parallel_threads:
+                torch.set_num_threads(int(self.cfg.parallel_threads))  # the front end's (this thread's) share
+            w.start()
+        last_ckpt_kfs = self.num_keyframes
         try:
             with progress_counter(len(self.indices), desc=f"slam {self.seq.name}", unit="frame",
                                   enabled=self.progress) as bar:
@@ -320,18 +359,34 @@ class SlamSystem:
                     self.records.append(rec)
                     self.next += 1
                     bar.update(1)
-                    bar.set_postfix_str(f"{rec.frame_class[:5]} kf={len(self.keyframes)} g={len(self.gmap)}",
-                                        refresh=False)
-                    if (self.cfg.checkpoint_every and len(self.keyframes) - last_ckpt_kfs
+                    bar.set_postfix_str(f"{rec.frame_class[:5]} kf={self.num_keyframes} "
+                                        f"g={len(self.gmap) if w is None else w.map_size()}", refresh=False)
+                    if (self.cfg.checkpoint_every and self.num_keyframes - last_ckpt_kfs
                             >= self.cfg.checkpoint_every):
+                        if w is not None:
+                            w.drain()  # a checkpoint holds a back end that has mapped every keyframe made
                         self.wall_s = time.perf_counter() - t_start
                         save_checkpoint(self)
-                        last_ckpt_kfs = len(self.keyframes)
+                        last_ckpt_kfs = self.num_keyframes
+            if w is not None:
+                w.drain()
+                w.close()
+                torch.set_num_threads(main_threads)  # the final refinement has the cores to itself
             if self.cfg.final_iterations:
                 self.backend.global_adjustment(self.cfg.final_iterations, "final", self.records)
         except KeyboardInterrupt:
             interrupted = True
             log.warning("interrupted at frame %d: writing a checkpoint and the results so far", self.next)
+            if w is not None:
+                try:
+                    self._drain_interrupted(w)
+                finally:
+                    torch.set_num_threads(main_threads)
+        except BaseException:
+            if w is not None:
+                w.close(abandon=True, timeout=60)
+                torch.set_num_threads(main_threads)
+            raise
         self.wall_s = time.perf_counter() - t_start
         if interrupted:
             save_checkpoint(self)
@@ -343,6 +398,20 @@ class SlamSystem:
         fps = len(self.records) / max(self.wall_s, 1e-9)
         return SlamResult(self.out, len(self.records), len(self.keyframes), len(self.gmap), len(self.loops), fps,
                           metrics, interrupted)
+
+    def _drain_interrupted(self, w: BackendWorker) -> None:
+        """Ctrl-C in parallel mode: map the queued keyframes so the checkpoint and the results are whole; a second
+        Ctrl-C abandons them (and the checkpoint) and stops the worker after the keyframe it is mapping."""
+        try:
+            if w.pending:
+                log.warning("mapping the %d queued keyframe(s) first (Ctrl-C again to abandon them)", w.pending)
+            w.drain()
+        except BaseException as e:  # a second Ctrl-C, or the worker's own error
+            if isinstance(e, KeyboardInterrupt):
+                log.warning("abandoning the queued keyframes: no checkpoint")
+            w.close(abandon=True, timeout=60)
+            raise
+        w.close()
 
 
 def run_slam(seq, cfg: SlamConfig, out_dir: str | Path, resume: bool = False, progress: bool = True) -> SlamResult:
