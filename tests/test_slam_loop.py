@@ -16,6 +16,25 @@ from blurbench.slam.loop import (LoopConfig, LoopDetector, _pose_information, bu
                                  pycolmap_available, quantize)
 from blurbench.slam.posegraph import PoseGraph
 
+# Pose bounds of the verification tests. Every value below is bit-for-bit the same at 1 and 2 BLAS/OpenMP threads
+# (pycolmap 4.2.1), so the margins are allowances for a regression, not for run-to-run spread.
+# 7-Scenes kitchen 10 <-> 260 against ground truth: measured 26.95 mm / 3.368 deg (pycolmap; the OpenCV back-end:
+# 26.56 mm / 3.412 deg). This is the data's floor (unregistered colour/depth, GT of the depth camera), so 3x would say
+# nothing; bound = the larger measured value + ~2.5x the 1.88 mm / 0.084 deg that the two back-ends differ by on the
+# same matches (the spread of two valid estimates), rounded up: 32 mm / 3.7 deg (old 5 cm / 5 deg).
+KITCHEN_GT_DT_BOUND_M = 0.032
+KITCHEN_GT_DR_BOUND_DEG = 3.7
+# pycolmap vs OpenCV on the same kitchen matches: measured 1.88 mm / 0.084 deg; ~3x: 6 mm / 0.25 deg (old 2 cm / 1 deg).
+KITCHEN_BACKENDS_DT_BOUND_M = 0.006
+KITCHEN_BACKENDS_DR_BOUND_DEG = 0.25
+# Demo revisits of frame 89 against exact poses: candidate 14 measured 1.72 mm / 0.139 deg -> ~3x, 5 mm / 0.45 deg;
+# candidate 0 (the wider baseline, 20.7 cm / 29.8 deg) measured 6.36 mm / 0.532 deg -> 3x would exceed the old
+# 1 cm / 1 deg, so measured + ~1/2: 10 mm / 0.8 deg.
+DEMO_VERIFY_BOUNDS = {14: (0.005, 0.45), 0: (0.010, 0.8)}
+# The loop edge 14 -> 89 in a two-node graph with node 14 fixed pulls the drifted query (122 mm / 2.9 deg off) back to
+# 1.72 mm from the truth, exactly the edge's own error (the only edge is satisfied exactly); ~3x: 5 mm (old 1 cm).
+DEMO_PULLED_BACK_BOUND_M = 0.005
+
 
 def pose_error(T_est, T_ref):
     """(translation error m, rotation error deg) of ``T_est`` against ``T_ref``."""
@@ -171,7 +190,7 @@ def test_kitchen_revisit_verifies_close_to_ground_truth(kitchen):
     dt, dr = pose_error(res.T_cand_query, T_gt)
     # measured: 2.7 cm / 3.4 deg, 72 of 86 matches (the same verification on the exact demo scene: ~1 mm /
     # 0.1 deg, so this floor is the data's: unregistered colour/depth, ground truth of the depth camera)
-    assert dt < 0.05 and dr < 5.0
+    assert dt < KITCHEN_GT_DT_BOUND_M and dr < KITCHEN_GT_DR_BOUND_DEG, (dt, dr)
     assert res.num_inliers >= 40 and res.inlier_ratio > 0.6
     if pycolmap_available():
         assert res.method == "pycolmap"
@@ -188,7 +207,7 @@ def test_kitchen_revisit_verifies_close_to_ground_truth(kitchen):
     res_cv = det_cv.verify(260, 10)
     assert res_cv is not None and res_cv.method.startswith("opencv")
     dt2, dr2 = pose_error(res_cv.T_cand_query, res.T_cand_query)
-    assert dt2 < 0.02 and dr2 < 1.0
+    assert dt2 < KITCHEN_BACKENDS_DT_BOUND_M and dr2 < KITCHEN_BACKENDS_DR_BOUND_DEG, (dt2, dr2)
 
 
 def test_kitchen_different_places_are_rejected(kitchen):
@@ -260,7 +279,8 @@ def test_demo_revisit_verifies():
         res = det.verify(89, c)
         assert res is not None, det.last_reason
         dt, dr = pose_error(res.T_cand_query, invert_T(seq[c].T_wc) @ seq[89].T_wc)
-        assert dt < 0.01 and dr < 1.0  # measured: 14: 1.7 mm / 0.14 deg, 0: 6.4 mm / 0.53 deg
+        # measured: 14: 1.7 mm / 0.14 deg, 0: 6.4 mm / 0.53 deg (see DEMO_VERIFY_BOUNDS)
+        assert dt < DEMO_VERIFY_BOUNDS[c][0] and dr < DEMO_VERIFY_BOUNDS[c][1], (c, dt, dr)
     assert det.verify(89, 30) is None and det.verify(89, 45) is None
     res = det.verify(89, 14)
     assert det.verify(60, 0) is None  # GT: 1.9 m and ~100 deg apart, looking at different walls
@@ -271,4 +291,4 @@ def test_demo_revisit_verifies():
     i, j, T_ij, info, kind = res.edge()
     g.add_edge({14: a, 89: b}[i], {14: a, 89: b}[j], T_ij, info, kind)
     out = g.optimize(fixed=(a,))
-    assert pose_error(out.T_wc[b], seq[89].T_wc)[0] < 0.01
+    assert pose_error(out.T_wc[b], seq[89].T_wc)[0] < DEMO_PULLED_BACK_BOUND_M

@@ -39,6 +39,15 @@ def ate_se3(est, ref):
 SIG_ODO = (0.002, 0.02)  # odometry noise per step: 2 mm, 0.02 rad (1.15 deg): rotation drift dominates
 SIG_LOOP = (0.003, 0.001)
 LOOPS = [(0, 39), (0, 38), (1, 39)] + [(k, k + 20) for k in range(0, 20, 4)]  # closure + across the circle
+# Bounds of test_drifting_loop_is_corrected (seed 0). Measured: ATE 81.6 mm dead-reckoned -> 9.443 mm optimised, last
+# pose 333 mm -> 3.004 mm from the truth, bit-for-bit the same at 1 and 2 BLAS/OpenMP threads. The 9.4 mm is the noise
+# floor of this graph's optimum (seeds 0-5: 8.9-12.1 mm; scaling the loop information by 0.1-10 or the rotation
+# information by 0.3-3 moves it only to 8.7-10.6 mm), so a 3x-the-measured bound would be looser than the old 1.5 cm
+# and pass almost anything. The check is instead that the optimiser reaches that optimum: measured + ~6% for the ATE
+# (10 mm) and + ~1/3 for the last pose (4 mm); stopping after 2 LM iterations (11.4 mm, 4.3 mm) fails both, where the
+# old 15 mm / 30 mm passed it.
+DRIFT_LOOP_ATE_BOUND_M = 0.010
+DRIFT_LOOP_LAST_POSE_BOUND_M = 0.004
 
 
 def info(sig_t, sig_r):
@@ -144,16 +153,16 @@ def test_drifting_loop_is_corrected():
     ate0 = ate_se3(est, T_true)
     res = g.optimize(fixed=(0,))
     ate1 = ate_se3(res.T_wc, T_true)
-    # measured (seed 0): 8.2 cm -> 0.94 cm (factor 8.6); the floor is set by the 2 mm / 3 mm edge noise
+    # measured (seed 0): 8.2 cm -> 0.94 cm (factor 8.6); the floor is set by the 2 mm / 3 mm edge noise (see the bounds)
     assert ate0 > 0.05
-    assert ate1 < 0.015
+    assert ate1 < DRIFT_LOOP_ATE_BOUND_M, ate1
     assert ate0 / ate1 > 5.0
     assert res.converged and res.final_cost < 0.05 * res.initial_cost
     assert res.rejected == []
     np.testing.assert_allclose(g.T_wc, res.T_wc)  # written back
     # the raw (unaligned) drift of the last pose is removed too: node 0 is the true pose
-    assert np.linalg.norm(res.T_wc[-1, :3, 3] - T_true[-1, :3, 3]) < 0.03 < np.linalg.norm(
-        est[-1, :3, 3] - T_true[-1, :3, 3])
+    assert np.linalg.norm(res.T_wc[-1, :3, 3] - T_true[-1, :3, 3]) < DRIFT_LOOP_LAST_POSE_BOUND_M
+    assert np.linalg.norm(est[-1, :3, 3] - T_true[-1, :3, 3]) > 0.03
 
 
 def test_cost_is_monotone_and_gauge_is_held():

@@ -33,6 +33,15 @@ DEMO_KEYFRAME_ATE_BOUND_M = 1.5e-3
 # 5.1 mm (max entry) away from it, so the check tells the two apart, which the old atol 2e-3 barely did.
 FAILED_TRACKED_POS_BOUND_M = 2e-5
 EXTRAPOLATION_ATOL = 1e-9
+# PSNR bounds of the same demo_run. Keyframe renders: measured 24.49 dB (24.49-24.50 over seeds 0-3 at 2 threads and
+# seed 0 at 1 thread, a 0.01 dB spread); bound = measured - 0.5 dB (the spread x50, i.e. a ~12% rise in MSE), 24.0 dB,
+# where the old 18 dB let the map lose 6.5 dB (4.5x the MSE). Held-out frame 5 (never trained on): measured 23.30 dB
+# with the per-image exposure fit (22.38 dB without), one run at 2 threads, not repeated (the run takes ~1 min); a
+# single view may vary more than a keyframe mean, so a wider window of measured +/- 1 dB (100x the keyframe spread):
+# 22.3-24.3 dB, where the old 15-50 dB spanned 35 dB. The upper side stays below the 24.49 dB of the trained keyframe
+# views, so a held-out frame scored like a trained one (e.g. leaked into the map) is flagged too.
+DEMO_PSNR_MIN_DB = 24.0
+DEMO_HELDOUT_PSNR_RANGE_DB = (22.3, 24.3)
 
 
 def _cfg(**kw) -> SlamConfig:
@@ -77,7 +86,8 @@ def test_end_to_end_outputs_and_accuracy(demo_run):
     # 14 frames of fast fr1_desk motion, partly blurred, at 160x120; measured 0.781 mm / 0.409 mm (see the bounds)
     assert m["ate_rmse_m"] < DEMO_ATE_BOUND_M, m["ate_rmse_m"]
     assert m["keyframes"]["ate_rmse_m"] < DEMO_KEYFRAME_ATE_BOUND_M, m["keyframes"]["ate_rmse_m"]
-    assert m["psnr_db"] > 18 and m["renders"]["count"] == res.keyframes
+    assert m["psnr_db"] > DEMO_PSNR_MIN_DB, m["psnr_db"]
+    assert m["renders"]["count"] == res.keyframes
     rt = json.loads((out / "runtime.json").read_text())
     assert rt["frames"] == len(seq) and rt["peak_rss_mb"] > 0 and {"mapping", "track", "route"} <= set(rt["stage_s"])
     assert len(list((out / "renders").glob("*.png"))) == res.keyframes
@@ -85,7 +95,8 @@ def test_end_to_end_outputs_and_accuracy(demo_run):
     assert rows[5]["keyframe"] == "0"
     assert [p.name for p in (out / "renders_heldout").iterdir()] == ["000005.png"]
     h = m["heldout"]
-    assert h["count"] == 1 and 15 < h["psnr_db"] < 50 and h["psnr_raw_db"] <= h["psnr_db"] + 1e-9
+    assert h["count"] == 1 and h["psnr_raw_db"] <= h["psnr_db"] + 1e-9
+    assert DEMO_HELDOUT_PSNR_RANGE_DB[0] < h["psnr_db"] < DEMO_HELDOUT_PSNR_RANGE_DB[1], h["psnr_db"]
     assert m["contract"]["data_kind"] == "synthetic" and "never a keyframe" in m["contract"]["heldout"]
     assert "exposure_fraction" in rows[0]
 
