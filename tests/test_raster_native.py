@@ -357,3 +357,50 @@ def test_bench_rows_name_backend_size_and_instruction_set():
     m = bench_mapping(width=48, height=32, n=300, iterations=5)
     assert m["backend"] == "native" and m["tile_isa"] == rows[0]["tile_isa"] and m["iterations_per_s"] > 0
     assert m["loss_last"] < m["loss_first"]
+
+
+def test_the_kernels_release_the_gil_while_they_compute():
+    """A Python thread keeps running while a native kernel computes (``--mode parallel`` relies on it). Measured:
+    during one ~1 s projection + compositing call a counting thread got 4.8 % of its solo count with the GIL held
+    (the kernels before the release), 100 % without it."""
+    import threading
+    import time
+
+    mod = native.load_raster()
+    W, H = 1280, 960
+    K = _K(1040.0, 1040.0, 640.0, 480.0)
+    T = _pose(0)
+    means, quats, log_scales, logits, colors = _scene(100000, 3, W, H, T, K)
+    quats = quats / quats.norm(dim=1, keepdim=True)
+    opac = torch.sigmoid(logits).contiguous()
+    args = (means.contiguous(), quats.contiguous(), log_scales.exp().contiguous(), opac, T.contiguous(), K, W, H,
+            0.01, 1000.0, 0)
+
+    def kernels():
+        m2, z, conic, radii, visible, reach, order = mod.project_forward(*args)
+        mod.raster_forward(m2, conic, opac, colors.contiguous(), z, order, reach, W, H, 0)
+
+    kernels()  # warm-up
+    ticks, stop = [0], threading.Event()
+
+    def count():
+        while not stop.is_set():
+            ticks[0] += 1
+
+    th = threading.Thread(target=count)
+    th.start()
+    time.sleep(0.01)
+    before = ticks[0]
+    t0 = time.perf_counter()
+    kernels()
+    busy = time.perf_counter() - t0
+    during = ticks[0] - before
+    stop.set()
+    th.join()
+    ticks[0], stop = 0, threading.Event()  # the counting thread alone, for as long
+    th = threading.Thread(target=count)
+    th.start()
+    time.sleep(busy)
+    stop.set()
+    th.join()
+    assert during > 0.3 * ticks[0], (during, ticks[0])

@@ -189,7 +189,7 @@ def kernel_status() -> dict[str, str]:
     ``disabled ...`` or ``unavailable: ... (torch path)``. Loads the kernels if they are not loaded yet."""
     load()
     raster = load_raster()
-    status = dict(_STATUS)
+    status = {k: _STATUS[k] for k in KERNELS if k in _STATUS}  # in KERNELS' order, whichever loaded first
     if raster is not None:
         status["raster"] += f", tile loops {raster.tile_isa()}"
     return status

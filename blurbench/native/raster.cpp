@@ -977,6 +977,9 @@ std::vector<torch::Tensor> raster_backward(torch::Tensor means2d, torch::Tensor 
   return {gm, gcn, gop, gcol, gz};
 }
 
+// The compute entry points run without the GIL (py::gil_scoped_release: their bodies touch no Python object;
+// arguments are converted before and results after), so a Python thread (the SLAM front end in --mode parallel)
+// runs while a kernel does.
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   namespace py = pybind11;
   g_tile_isa = best_tile_isa();  // chosen once, before any OpenMP thread reads it
@@ -1010,16 +1013,16 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("sort_depth_order_reference", &sort_depth_order_reference,
         "visible Gaussians by depth, stable (std::stable_sort; the tests' statement)", py::arg("depths"),
         py::arg("visible"));
-  m.def("project_forward", &project_forward, "Gaussian projection, forward (see raster.cpp)", py::arg("means"),
+  m.def("project_forward", &project_forward, py::call_guard<py::gil_scoped_release>(), "Gaussian projection, forward (see raster.cpp)", py::arg("means"),
         py::arg("quats"), py::arg("scales"), py::arg("opac"), py::arg("T_cw"), py::arg("K"), py::arg("width"),
         py::arg("height"), py::arg("near"), py::arg("far"), py::arg("nthreads") = 0);
-  m.def("project_backward", &project_backward, "Gaussian projection, backward (see raster.cpp)", py::arg("means"),
+  m.def("project_backward", &project_backward, py::call_guard<py::gil_scoped_release>(), "Gaussian projection, backward (see raster.cpp)", py::arg("means"),
         py::arg("quats"), py::arg("scales"), py::arg("T_cw"), py::arg("K"), py::arg("visible"),
         py::arg("grad_means2d"), py::arg("grad_depths"), py::arg("grad_conic"), py::arg("nthreads") = 0);
-  m.def("raster_forward", &raster_forward, "Gaussian compositing, forward (see raster.cpp)", py::arg("means2d"),
+  m.def("raster_forward", &raster_forward, py::call_guard<py::gil_scoped_release>(), "Gaussian compositing, forward (see raster.cpp)", py::arg("means2d"),
         py::arg("conics"), py::arg("opac"), py::arg("colors"), py::arg("depths"), py::arg("order"),
         py::arg("reach"), py::arg("width"), py::arg("height"), py::arg("nthreads") = 0);
-  m.def("raster_backward", &raster_backward, "Gaussian compositing, backward (see raster.cpp)",
+  m.def("raster_backward", &raster_backward, py::call_guard<py::gil_scoped_release>(), "Gaussian compositing, backward (see raster.cpp)",
         py::arg("means2d"), py::arg("conics"), py::arg("opac"), py::arg("colors"), py::arg("depths"),
         py::arg("offsets"), py::arg("ids"), py::arg("T_final"), py::arg("n_contrib"), py::arg("thr"),
         py::arg("span"), py::arg("full"), py::arg("rows"), py::arg("grad_rgb"), py::arg("grad_depth"),

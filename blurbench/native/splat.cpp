@@ -108,5 +108,7 @@ std::vector<torch::Tensor> zbuffer_splat(torch::Tensor X, torch::Tensor T, torch
 }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("zbuffer_splat", &zbuffer_splat, "z-buffered point splat (see splat.cpp)");
+  // without the GIL: the body touches no Python object (see raster.cpp)
+  m.def("zbuffer_splat", &zbuffer_splat, pybind11::call_guard<pybind11::gil_scoped_release>(),
+        "z-buffered point splat (see splat.cpp)");
 }
