@@ -29,3 +29,20 @@ class _LazyModule:
 def lazy_module(name: str) -> Any:
     """A stand-in for ``import name`` that imports ``name`` when one of its attributes is first read."""
     return _LazyModule(name)
+
+
+def lazy_exports(package: str, exports: dict[str, str], namespace: dict[str, Any]):
+    """PEP 562 hooks for a package whose public names live in submodules imported on first access:
+    ``__getattr__, __dir__ = lazy_exports(__name__, {"Name": "submodule", ...}, globals())``."""
+
+    def __getattr__(name: str) -> Any:
+        if name in exports:
+            value = getattr(importlib.import_module(f".{exports[name]}", package), name)
+            namespace[name] = value
+            return value
+        raise AttributeError(f"module {package!r} has no attribute {name!r}")
+
+    def __dir__() -> list[str]:
+        return sorted(set(namespace) | set(exports))
+
+    return __getattr__, __dir__

@@ -11,8 +11,9 @@ odometry for comparison), ``bench`` (``blurbench bench slam``).
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from ..lazy import lazy_exports
 
 _EXPORTS = {"SlamConfig": "config", "DemoInput": "inputs", "open_slam_input": "inputs", "SlamResult": "system",
             "SlamSystem": "system", "run_slam": "system"}
@@ -27,13 +28,4 @@ if TYPE_CHECKING:
     from .system import SlamResult, SlamSystem, run_slam
 
 
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -40,7 +40,9 @@ import numpy as np
 
 from ..errors import DataFormatError, DataMissingError
 from ..geometry import check_rigid, invert_T, make_T, quat_to_rotmat, rotmat_to_quat
+from ..datasets.base import Intrinsics
 from ..io import atomic_path, write_text_atomic
+from .posegraph import Edge
 
 POSEGRAPH_FILE = "posegraph.json"
 POSEGRAPH_SCHEMA = "blurbench.slam.posegraph.v1"
@@ -49,27 +51,8 @@ G2O_INFO_SCALE = np.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0])
 _UPPER = np.triu_indices(6)  # row by row: (0,0) (0,1) … (0,5) (1,1) … (5,5), g2o's order
 
 
-@dataclass
-class RunCamera:
-    """The pinhole camera of a run at its processing resolution (pixels)."""
-
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-
-@dataclass
-class GraphEdge:
-    """``T_i_j [4, 4]`` ≈ ``T_wc_i⁻¹ T_wc_j`` with ``information [6, 6]`` over ``(ρ, ω)``; kind odometry | loop."""
-
-    i: int
-    j: int
-    T_i_j: np.ndarray
-    information: np.ndarray
-    kind: str = "odometry"
+GraphEdge = Edge
+"""An edge of a run's pose graph: :class:`blurbench.slam.posegraph.Edge` (the graph's own edge type)."""
 
 
 @dataclass
@@ -77,7 +60,7 @@ class RunGraph:
     """What ``posegraph.json`` holds: camera, keyframe ids, poses ``T_wc [N, 4, 4]``, image paths (relative to the
     run folder; None where the run kept none), names, timestamps, and the edges."""
 
-    camera: RunCamera | None
+    camera: Intrinsics | None  # pinhole, no distortion (the processing-size frames are undistorted)
     ids: list[int]
     T_wc: np.ndarray
     images: list[str | None] = field(default_factory=list)
@@ -110,7 +93,7 @@ def load_run_graph(run_dir: str | Path) -> RunGraph:
                               expected=POSEGRAPH_SCHEMA)
     try:
         c = d["camera"]
-        cam = RunCamera(int(c["width"]), int(c["height"]), float(c["fx"]), float(c["fy"]), float(c["cx"]),
+        cam = Intrinsics(int(c["width"]), int(c["height"]), float(c["fx"]), float(c["fy"]), float(c["cx"]),
                         float(c["cy"])) if c is not None else None
         nodes = d["nodes"]
         ids = [int(n["id"]) for n in nodes]
