@@ -196,3 +196,80 @@ def bench_metrics(repeats: int = 3) -> dict[str, Any]:
     return {"bench": "metrics", "image": "scikit-image astronaut, 640x480", "metrics": len(rows),
             "panel_seconds": round(total, 3), "target_panel_seconds": 1.5, "rows": rows,
             "cpu_count": os.cpu_count(), "machine": platform.machine()}
+
+
+STUDY_CONFIG = Path(__file__).resolve().parents[1] / "reports" / "study" / "config.yaml"
+"""The detector study's recorded inputs (``pairs:`` relative to the checkout): ``bench score``'s default images."""
+
+
+def study_images(config: str | Path = STUDY_CONFIG) -> tuple[list[Path], list[str]]:
+    """The images of the pairs ``reports/study`` was made from (``config.yaml``'s ``pairs``, relative to the
+    checkout): ``(files, pair sources)``."""
+    import yaml
+
+    from .errors import DataMissingError
+    from .metrics.rank import load_pairs
+
+    config = Path(config)
+    srcs = [str(s) for s in (yaml.safe_load(config.read_text()) or {}).get("pairs") or []]
+    root = config.resolve().parents[2]
+    paths = [Path(s) if Path(s).is_absolute() else root / s for s in srcs]
+    missing = [str(p) for p in paths if not p.exists()]
+    if missing:
+        raise DataMissingError(f"the study's pair datasets are not on disk: {', '.join(missing)}",
+                               hint="make them with `bash reports/study.sh` (about 10 minutes), or give --pairs DIR")
+    return sorted({f for p in paths for pr in load_pairs(p) for f in (pr.sharp, pr.blur)}), srcs
+
+
+def _same_scores(a: list[list[Any]], b: list[list[Any]]) -> bool:
+    """Bit-equal score tables (None where undefined; NaN equals NaN)."""
+    def same(x, y):
+        return x == y or (isinstance(x, float) and isinstance(y, float) and x != x and y != y)
+
+    return len(a) == len(b) and all(len(r) == len(q) and all(map(same, r, q)) for r, q in zip(a, b))
+
+
+def bench_score(pairs: list[str] | None = None, images: list[str] | None = None, workers: tuple[int, ...] = (1, 2),
+                executor: str = "processes", scheduler: str | None = None, metrics: list[str] | None = None,
+                limit: int | None = None, progress: bool = True) -> dict[str, Any]:
+    """Score the same images (default: the study's pairs, :func:`study_images`; or ``pairs`` datasets, or
+    ``images`` files / folders) with the offline panel (or ``metrics``), cache off, once per worker count of
+    ``workers`` on ``executor``, side by side in one run. Per row: images/s over the whole call (executor start-up
+    and worker imports included), the start-up alone, and the speed-up over the first row; the scores of every
+    row must equal the first's (``identical_scores``). Target: ≥ 1.7× with 2 workers on 2 cores."""
+    from .executor import open_executor
+    from .metrics.rank import load_pairs
+    from .metrics.scoring import collect_images, offline_panel, score_files
+
+    if images:
+        files, label = collect_images(images), {"images": list(images)}
+    elif pairs:
+        files = sorted({f for src in pairs for pr in load_pairs(src) for f in (pr.sharp, pr.blur)})
+        label = {"pairs": list(pairs)}
+    else:
+        files, srcs = study_images()
+        label = {"pairs": srcs, "from": "reports/study/config.yaml"}
+    if limit:
+        files = files[:limit]
+    names = list(metrics) if metrics else offline_panel()
+    rows: list[dict[str, Any]] = []
+    first = None
+    for w in workers:
+        t0 = time.perf_counter()
+        with open_executor(executor, w, scheduler) as ex:
+            started = time.perf_counter() - t0
+            scored = score_files(files, names, workers=w, cache=None, progress=progress, executor=ex)
+        wall = time.perf_counter() - t0
+        values = [[r[m] for m in names] for r in scored]
+        first = values if first is None else first
+        row = {"executor": executor, "workers": w, "threads_per_worker": 1, "images": len(files),
+               "seconds": round(wall, 3), "startup_s": round(started, 3), "images_per_s": round(len(files) / wall, 4),
+               "identical_scores": _same_scores(values, first)}
+        row["speedup_vs_first"] = round(row["images_per_s"] / rows[0]["images_per_s"], 3) if rows else 1.0
+        rows.append(row)
+    return {"bench": "score", "input": label, "images": len(files), "metrics": names, "executor": executor,
+            "scheduler": scheduler, "cache": False, "rows": rows,
+            "ratio": rows[-1]["speedup_vs_first"] if len(rows) > 1 else None,
+            "identical_scores": all(r["identical_scores"] for r in rows),
+            "target": "images/s with 2 workers >= 1.7x the single worker's on 2 cores (dask LocalCluster)",
+            "cpu_count": os.cpu_count(), "machine": platform.machine()}

@@ -49,6 +49,27 @@ def _add_seq_options(p: argparse.ArgumentParser) -> None:
                    help="demo: number of frames rendered along the path (default: 90)")
 
 
+def _add_executor_options(p: argparse.ArgumentParser, what: str = "tasks") -> None:
+    """``--executor``, ``--workers``, ``--scheduler`` (blurbench.executor), the same on every command that runs many
+    independent tasks."""
+    from .executor import EXECUTORS
+
+    g = p.add_argument_group("executor options")
+    g.add_argument("--executor", default=None, choices=tuple(EXECUTORS),
+                   help=f"where the {what} run: " + "; ".join(f"{k}: {v}" for k, v in EXECUTORS.items()) +
+                        " (default: processes with --workers > 1, dask with --scheduler, else local)")
+    g.add_argument("--workers", type=int, default=1, metavar="N",
+                   help=f"{what} run at once: worker processes of processes / the dask LocalCluster, one thread "
+                        "each (default: 1)")
+    g.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="an existing dask cluster's scheduler, e.g. tcp://HOST:8786 (implies --executor dask; "
+                        "needs blurbench[cluster])")
+
+
+def _executor_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    return {"executor": args.executor, "workers": args.workers, "scheduler": args.scheduler}
+
+
 def _reader_options(args: argparse.Namespace) -> dict[str, Any]:
     opts: dict[str, Any] = {}
     if args.max_diff is not None:
@@ -174,6 +195,11 @@ def cmd_slam(args: argparse.Namespace) -> int:
     from .slam import DemoInput, SlamConfig, open_slam_input, run_slam
 
     cfg = _build(SlamConfig, args)
+    from .slam.viewer import viewer_from_options
+
+    viewer = viewer_from_options(args.viewer, rerun_save=args.rerun_save, rerun_connect=args.rerun_connect,
+                                 image_scale=args.viewer_image_scale, map_every=args.viewer_map_every,
+                                 map_points=args.viewer_map_points)  # before the input: a missing package fails fast
     opts: dict[str, Any] = {}
     if args.max_diff is not None:
         opts["max_diff_s"] = args.max_diff
@@ -186,7 +212,7 @@ def cmd_slam(args: argparse.Namespace) -> int:
     seq = open_slam_input(name, out, cfg.width, cfg.height, demo, data_root=args.data_root,
                           progress=not args.quiet, **opts)
     log.info("SLAM on %s (%d frames, %s) -> %s", seq.name, len(seq), seq.format, out)
-    res = run_slam(seq, cfg, out, resume=args.resume, progress=not args.quiet)
+    res = run_slam(seq, cfg, out, resume=args.resume, progress=not args.quiet, viewer=viewer)
     print(res.summary())
     return 130 if res.interrupted else 0
 
@@ -323,13 +349,15 @@ def cmd_report(args: argparse.Namespace) -> int:
             raise BlurbenchError("--measure-spread needs --suite FILE (its slam jobs are rerun with several seeds)")
         work = Path(args.work)  # the spread runs beside --work, never inside it (they are not leaderboard entries)
         spread = suite.measure_spread(args.suite, work.with_name(work.name + "-spread"), args.measure_spread,
-                                      shared_data=args.shared_data, progress=not args.quiet)
+                                      shared_data=args.shared_data, progress=not args.quiet,
+                                      **_executor_kwargs(args))
         write_json_atomic(spread_path, {"schema": "blurbench.spread.v1", "seeds": args.measure_spread,
                                         "suite": str(args.suite), "entries": spread})
         print(f"run-to-run spread of {len(spread)} entries over {args.measure_spread} seeds: {spread_path}")
     if args.suite:
         work = Path(args.work)
-        suite.run_suite(args.suite, work, shared_data=args.shared_data, progress=not args.quiet)
+        suite.run_suite(args.suite, work, shared_data=args.shared_data, progress=not args.quiet,
+                        **_executor_kwargs(args))
         folders.append(str(work))
     if not folders:
         raise BlurbenchError("nothing to report: give result folders and/or --suite FILE")
@@ -353,6 +381,21 @@ def cmd_report(args: argparse.Namespace) -> int:
             return 1
         print(f"no regression against {baseline}")
     return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from .sweep import run_sweep
+
+    try:
+        res = run_sweep(args.spec, args.out, shared_data=args.shared_data, progress=not args.quiet,
+                        **_executor_kwargs(args))
+    except KeyboardInterrupt:
+        print("interrupted; rerun the same command to resume (finished jobs are kept)", file=sys.stderr)
+        return 130
+    print(Path(res["summary"]["md"]).read_text())
+    print(f"{res['jobs']} jobs: {res['skipped']} finished before, {res['ran']} run, {res['failed']} failed; summary in "
+          f"{res['summary']['csv']}, {res['summary']['md']}, {res['summary']['png']}")
+    return 1 if res["failed"] else 0
 
 
 def cmd_metrics_list(args: argparse.Namespace) -> int:
@@ -400,8 +443,8 @@ def cmd_score(args: argparse.Namespace) -> int:
 
     files = collect_images(args.inputs)
     metrics = [m.strip() for m in args.metrics.split(",")] if args.metrics else None
-    rows = score_files(files, metrics, workers=args.workers, cache=None if args.no_cache else default_cache_path(),
-                       progress=not args.quiet)
+    rows = score_files(files, metrics, cache=None if args.no_cache else default_cache_path(),
+                       progress=not args.quiet, **_executor_kwargs(args))
     path = write_table(rows, args.out)
     fails = summarise_failures(rows)
     print(f"scored {len(rows)} images with {len(rows[0]) - 2} metrics into {path}")
@@ -412,16 +455,20 @@ def cmd_score(args: argparse.Namespace) -> int:
 
 
 def cmd_rank_metrics(args: argparse.Namespace) -> int:
-    from .metrics.rank import load_pairs, rank_metrics
+    from .metrics.rank import load_labels, load_pairs, rank_metrics
 
     pairs = [p for src in args.pairs for p in load_pairs(src, annotations=args.sharp_frames, max_gap_s=args.max_gap)]
+    labelled = [x for spec in (args.labels or []) for x in load_labels(spec)]
     metrics = [m.strip() for m in args.metrics.split(",")] if args.metrics else None
-    rank_metrics(pairs, args.out, metrics=metrics, workers=args.workers, n_boot=args.bootstrap, seed=args.seed,
-                 cache=None if args.no_cache else "default", progress=not args.quiet,
-                 inputs={"pairs": list(args.pairs), "sharp_frames": args.sharp_frames, "max_gap_s": args.max_gap})
+    rank_metrics(pairs, args.out, metrics=metrics, n_boot=args.bootstrap, seed=args.seed,
+                 cache=None if args.no_cache else "default", progress=not args.quiet, **_executor_kwargs(args),
+                 inputs={"pairs": list(args.pairs), "sharp_frames": args.sharp_frames, "max_gap_s": args.max_gap,
+                         "labels": list(args.labels or [])},
+                 labelled=labelled, timing=not args.no_timing)
     print((Path(args.out) / "ranking.md").read_text())
-    print(f"wrote scores.csv, ranking.csv, ranking_by_group.csv, ranking.md, plots, detector.json and config.yaml "
-          f"to {args.out}")
+    print(f"wrote scores.csv, ranking.csv, ranking_by_group.csv, ranking.md, the detector study (detection.csv/.md, "
+          f"by_source.csv, by_amount.csv, transfer.csv, robustness.csv, timing.csv), plots, detector.json and "
+          f"config.yaml to {args.out}")
     return 0
 
 
@@ -490,6 +537,21 @@ def cmd_bench_slam(args: argparse.Namespace) -> int:
     for payload in report.values():
         print(format_table(payload))
         print()
+    return 0
+
+
+def cmd_bench_score(args: argparse.Namespace) -> int:
+    from .bench import bench_score
+
+    workers = tuple(int(w) for w in args.workers.split(","))
+    metrics = [m.strip() for m in args.metrics.split(",")] if args.metrics else None
+    out = bench_score(pairs=args.pairs, images=args.images, workers=workers, executor=args.executor,
+                      scheduler=args.scheduler, metrics=metrics, limit=args.limit, progress=not args.quiet)
+    print(json.dumps(out, indent=2))
+    if not args.no_write:
+        from .artifacts import write_artifact
+
+        log.info("wrote %s", write_artifact("score-scaling", out, args.out, threads=1))
     return 0
 
 
@@ -609,7 +671,23 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--check", action="store_true", help="exit 1 when a tracked figure regresses beyond its tolerance")
     r.add_argument("--update-baseline", action="store_true", help="write the current figures as the new baseline")
     r.add_argument("--print", action="store_true", help="print the Markdown leaderboard")
+    _add_executor_options(r, "suite jobs")
     r.set_defaults(func=cmd_report)
+
+    sw = sub.add_parser("sweep", help="a grid of slam / synthesize / eval configurations x sequences x seeds from a "
+                                      "YAML spec; resumable, each job in its own folder, summary table and plot",
+                        description="Run every job of a sweep spec (kind, sequences, seeds, base, configurations, "
+                                    "grid; see blurbench.sweep) into OUT/jobs/<config>-<seq>-s<seed>-<key8>/, skip "
+                                    "the jobs a previous run finished (their job.json), retry failed ones, and write "
+                                    "OUT/summary.csv, summary.md and summary.png (mean +- std over seeds).")
+    _add_common(sw)
+    sw.add_argument("spec", metavar="SPEC.yaml", help="the sweep spec (e.g. reports/sweeps/kitchen.yaml)")
+    sw.add_argument("--out", required=True, metavar="DIR", help="output folder (rerun with the same DIR to resume)")
+    sw.add_argument("--shared-data", default=None, metavar="DIR",
+                    help="the folder for {shared} in the spec (default: the spec's shared:, else ../shared/data beside "
+                         "the checkout)")
+    _add_executor_options(sw, "sweep jobs")
+    sw.set_defaults(func=cmd_sweep)
 
     ml = sub.add_parser("metrics", help="the no-reference metric registry")
     mlsub = ml.add_subparsers(dest="metrics_command", metavar="ACTION", required=True)
@@ -634,7 +712,7 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--metrics", default=None, metavar="A,B,...",
                     help="comma-separated metric names (default: the whole offline panel, see `metrics list`)")
     sc.add_argument("--out", required=True, metavar="FILE", help="output table: .csv or .parquet (one row an image)")
-    sc.add_argument("--workers", type=int, default=1, help="worker processes over images (default: 1)")
+    _add_executor_options(sc, "images")
     sc.add_argument("--no-cache", action="store_true",
                     help="do not read or write the score cache (default: ~/.cache/blurbench/scores.sqlite)")
     sc.set_defaults(func=cmd_score)
@@ -653,8 +731,14 @@ def build_parser() -> argparse.ArgumentParser:
     rk.add_argument("--out", required=True, metavar="DIR", help="output folder")
     rk.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the 95%% CIs (default: 1000)")
     rk.add_argument("--seed", type=int, default=0, help="bootstrap seed (default: 0)")
-    rk.add_argument("--workers", type=int, default=1, help="worker processes over images (default: 1)")
+    _add_executor_options(rk, "images")
     rk.add_argument("--no-cache", action="store_true", help="do not use the score cache")
+    rk.add_argument("--labels", action="append", default=None, metavar="LABEL=DIR|CSV",
+                    help="unpaired labelled images for the detector statistics (AUC, transfer, ...): sharp=DIR or "
+                         "blurry=DIR (every image of the folder), or a CSV with columns image,label[,source,blur_type]; "
+                         "repeat to pool several")
+    rk.add_argument("--no-timing", action="store_true",
+                    help="skip timing every metric per frame at 320x240 and 640x480 (timing.csv)")
     rk.set_defaults(func=cmd_rank_metrics)
 
     from .slam.inputs import DemoInput
@@ -693,6 +777,23 @@ def build_parser() -> argparse.ArgumentParser:
                          f"(default: {demo_defaults.sensor})")
     sl.add_argument("--out", default=None, metavar="DIR", help="output folder (default: out/slam-<seq>)")
     sl.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out (same options)")
+    from .slam.viewer import VIEWERS
+
+    sl.add_argument("--viewer", default=None, choices=sorted(VIEWERS),
+                    help="watch the run: rerun (rerun-sdk, pip install 'blurbench[viewer]'; spawns a viewer window "
+                         "when there is a display and neither --rerun-save nor --rerun-connect is given) or none "
+                         "(default: rerun when a --rerun-* option is given, else none); the results are the same")
+    sl.add_argument("--rerun-save", default=None, metavar="FILE.rrd",
+                    help="write a rerun recording of the run (works headless; open it later with `rerun FILE.rrd`)")
+    sl.add_argument("--rerun-connect", default=None, metavar="ADDR",
+                    help="stream to a running rerun viewer: HOST:PORT (e.g. 127.0.0.1:9876, what `rerun` listens "
+                         "on) or a rerun+http://HOST:PORT/relay URL")
+    sl.add_argument("--viewer-image-scale", type=float, default=1.0, metavar="S",
+                    help="log the input images downscaled by S in (0, 1] (default: 1, the processing size)")
+    sl.add_argument("--viewer-map-every", type=int, default=5, metavar="N",
+                    help="show the Gaussian map every N keyframes (0: only at the end; default: 5)")
+    sl.add_argument("--viewer-map-points", type=int, default=20000, metavar="N",
+                    help="at most N Gaussian centres per map update, evenly subsampled (default: 20000)")
     sl.add_argument("--config", default=None, metavar="FILE", help="YAML or TOML file of options; nested sections "
                                                                     "frontend:, tracking:, mapping:, growth:, loop:")
     sl.add_argument("--set", action="append", metavar="KEY=VALUE",
@@ -823,6 +924,28 @@ def build_parser() -> argparse.ArgumentParser:
                                          "beside the reference implementations")
     bm.add_argument("--repeats", type=int, default=3, help="timed runs per metric; the best is reported (default: 3)")
     bm.set_defaults(func=cmd_bench_metrics)
+    bsc = bsub.add_parser("score", help="images/s of the offline panel with 1 vs 2 (or more) workers on the same "
+                                        "images, side by side (writes reports/bench/score-scaling.json)",
+                          description="Score the same images (default: the pairs reports/study was made from) with "
+                                      "the score cache off, once per worker count, and report images/s per row, "
+                                      "the speed-up over the first row and whether every row's scores are equal.")
+    _add_common(bsc)
+    bsc.add_argument("--workers", default="1,2", metavar="N,M,...",
+                     help="worker counts to time, comma-separated (default: 1,2)")
+    bsc.add_argument("--executor", default="dask", choices=("local", "processes", "dask"),
+                     help="executor of every row (default: dask, a LocalCluster of N single-threaded processes)")
+    bsc.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                     help="time an existing dask cluster instead (tcp://HOST:8786)")
+    bsc.add_argument("--pairs", action="append", default=None, metavar="DIR",
+                     help="pair datasets to score instead of the study's (repeatable)")
+    bsc.add_argument("--images", action="append", default=None, metavar="IMAGE|DIR",
+                     help="image files or folders to score instead of pairs (repeatable)")
+    bsc.add_argument("--metrics", default=None, metavar="A,B,...", help="metrics (default: the offline panel)")
+    bsc.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N images (a trial run)")
+    bsc.add_argument("--out", default=None, metavar="DIR",
+                     help="where the artefact score-scaling.json goes (default: reports/bench)")
+    bsc.add_argument("--no-write", action="store_true", help="print only; write no artefact")
+    bsc.set_defaults(func=cmd_bench_score)
     return p
 
 

@@ -21,6 +21,11 @@ Suite file: ``{"jobs": [{"name": ..., "kind": ..., ["data_kind": ...], options..
 String options may use ``{shared}`` (the shared data folder) and ``{work}``; a job whose inputs are missing is
 skipped with a warning (the baseline check then reports it). ``data_kind`` (``synthetic``, ``semi-synthetic``,
 ``real``) is recorded in the result's contract; ``slam`` jobs find theirs.
+
+Jobs are independent, each in its own folder, except where a job reads another's output (an option naming
+``{work}/<name>`` or ``{work}/<name>-data``): :func:`run_suite` runs them in waves, every job after the jobs it
+reads, and the jobs of a wave on any executor (:mod:`blurbench.executor`; ``local`` by default, one after another).
+A failed job is recorded and the others finish; :func:`run_suite` then raises one error naming every failure.
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ from typing import Any, Callable
 
 import yaml
 
-from .errors import ConfigError
+from .errors import BlurbenchError, ConfigError
 from .io import write_json_atomic
 
 log = logging.getLogger(__name__)
@@ -94,6 +99,24 @@ def _stamp(out: Path, data_kind: str | None, source: str) -> None:
     write_json_atomic(mj, m)
 
 
+@dataclass(frozen=True)
+class Substitution:
+    """``{shared}`` and ``{work}`` in string options, recursively in lists and mappings (picklable: suite jobs may
+    run in worker processes)."""
+
+    shared: Path
+    work: Path
+
+    def __call__(self, v: Any) -> Any:
+        if isinstance(v, str):
+            return v.format(shared=self.shared, work=self.work)
+        if isinstance(v, list):
+            return [self(x) for x in v]
+        if isinstance(v, dict):
+            return {k: self(x) for k, x in v.items()}
+        return v
+
+
 @dataclass
 class _Context:
     work: Path
@@ -108,9 +131,10 @@ def _run_eval(job: Job, out: Path, ctx: _Context) -> None:
 
     opts = dict(job.options)
     args = {k: opts.pop(k, None) for k in ("est", "gt", "renders", "gt_images", "keyframes")}
-    res = evaluate(args["est"], args["gt"], build_config(EvalConfig, opts), renders=args["renders"],
-                   gt_images=args["gt_images"], keyframes=args["keyframes"])
-    write_results(res, out)
+    cfg = build_config(EvalConfig, opts)
+    res = evaluate(args["est"], args["gt"], cfg, renders=args["renders"], gt_images=args["gt_images"],
+                   keyframes=args["keyframes"])
+    write_results(res, out, plots=cfg.plots)
     _stamp(out, job.data_kind, "external estimate")
 
 
@@ -161,57 +185,131 @@ RUNNERS: dict[str, Callable[[Job, Path, _Context], None]] = {
     "eval": _run_eval, "synthesize": _run_synthesize, "rank": _run_rank, "slam": _run_slam}
 
 
+class SuiteJobsFailed(BlurbenchError):
+    """Suite jobs failed (the others finished): ``failures`` maps each job name to its
+    :class:`~blurbench.executor.TaskFailure`."""
+
+    def __init__(self, failures: dict[str, Any]):
+        self.failures = failures
+        super().__init__(f"{len(failures)} suite job(s) failed (the others finished):\n  " + "\n  ".join(
+            f"{name}: {f}" for name, f in failures.items()) + "\n  (-v prints their tracebacks)")
+
+
+def run_job(job: Job, out: Path, ctx: _Context) -> str:
+    """Run one suite job into ``out`` with its kind's runner (:data:`RUNNERS`); returns ``str(out)``. The task an
+    executor runs: module-level, its arguments picklable."""
+    RUNNERS[job.kind](job, Path(out), ctx)
+    return str(out)
+
+
+def job_dependencies(jobs: list[Job], work: Path) -> dict[str, set[str]]:
+    """For each job, the names of the jobs whose output folders (``<work>/<name>``, ``<work>/<name>-data``) one of
+    its options (after substitution) names."""
+    outs = {j.name: (str(work / j.name), str(work / f"{j.name}-data")) for j in jobs}
+
+    def strings(v: Any):
+        if isinstance(v, str):
+            yield v
+        elif isinstance(v, (list, tuple)):
+            for x in v:
+                yield from strings(x)
+        elif isinstance(v, dict):
+            for x in v.values():
+                yield from strings(x)
+
+    deps: dict[str, set[str]] = {}
+    for j in jobs:
+        found = set()
+        for v in strings(j.options):
+            v = str(Path(v)) if v else v
+            for other, paths in outs.items():
+                if other != j.name and any(v == p or v.startswith(p + "/") for p in paths):
+                    found.add(other)
+        deps[j.name] = found
+    return deps
+
+
 def run_suite(suite_path: str | Path, work_dir: str | Path, shared_data: str | Path | None = None,
-              progress: bool = True, seed: int | None = None, kinds: tuple[str, ...] | None = None) -> list[str]:
-    """Run the jobs of a suite file (module docstring) into ``work_dir``; returns the result folders written.
+              progress: bool = True, seed: int | None = None, kinds: tuple[str, ...] | None = None,
+              executor: str | Any | None = None, workers: int = 1, scheduler: str | None = None) -> list[str]:
+    """Run the jobs of a suite file (module docstring) into ``work_dir``; returns the result folders written, in
+    the suite's order.
 
     ``shared_data``: the folder for ``{shared}`` (default :func:`default_shared_data`). ``seed``: run the ``slam``
     jobs with this seed (SLAM and demo synthesis) instead of theirs; ``kinds``: only jobs of these kinds
-    (:func:`measure_spread` reruns the ``slam`` jobs and the ``synthesize`` jobs they read).
+    (:func:`measure_spread` reruns the ``slam`` jobs and the ``synthesize`` jobs they read). ``executor``,
+    ``workers``, ``scheduler``: where the jobs of a wave run (:func:`blurbench.executor.run_tasks`; default one
+    after another in this process). Raises :class:`SuiteJobsFailed` after the other jobs finished when jobs failed.
     """
+    from .executor import TaskFailure, open_executor, run_tasks
+
     jobs = load_suite(suite_path)
     shared = Path(shared_data) if shared_data else default_shared_data(suite_path)
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
-
-    def sub(v):
-        return v.format(shared=shared, work=work) if isinstance(v, str) else v
-
+    sub = Substitution(shared, work)
     ctx = _Context(work, progress, seed, sub)
-    done = []
-    for job in jobs:
-        if kinds is not None and job.kind not in kinds:
-            continue
-        job = Job(job.name, job.kind, job.data_kind, {k: sub(v) for k, v in job.options.items()})
-        missing = [job.options[k] for k in INPUT_KEYS if k in job.options and
-                   not str(job.options[k]).startswith("demo") and not Path(job.options[k]).exists()]
-        if missing:
-            log.warning("suite job %s skipped: missing %s", job.name, ", ".join(map(str, missing)))
-            continue
-        out = work / job.name
-        RUNNERS[job.kind](job, out, ctx)
-        done.append(str(out))
-    return done
+    jobs = [Job(j.name, j.kind, j.data_kind, sub(j.options)) for j in jobs if kinds is None or j.kind in kinds]
+    deps = job_dependencies(jobs, work)
+    order = {j.name: k for k, j in enumerate(jobs)}
+    done: dict[str, str] = {}
+    failures: dict[str, Any] = {}
+    pending = list(jobs)
+    with open_executor(executor, workers, scheduler) as ex:
+        while pending:
+            ready = [j for j in pending if not (deps[j.name] & {p.name for p in pending})]
+            if not ready:
+                raise ConfigError(f"{suite_path}: the jobs {', '.join(j.name for j in pending)} read each other's "
+                                  "outputs (a cycle)")
+            pending = [j for j in pending if j not in ready]
+            tasks = {}
+            for job in ready:
+                if deps[job.name] & set(failures):
+                    log.warning("suite job %s skipped: a job it reads failed (%s)", job.name,
+                                ", ".join(sorted(deps[job.name] & set(failures))))
+                    continue
+                missing = [job.options[k] for k in INPUT_KEYS if k in job.options and
+                           not str(job.options[k]).startswith("demo") and not Path(job.options[k]).exists()]
+                if missing:
+                    log.warning("suite job %s skipped: missing %s", job.name, ", ".join(map(str, missing)))
+                    continue
+                tasks[job.name] = (job, work / job.name, ctx)
+            for name, res in run_tasks(run_job, tasks, executor=ex, progress=progress and len(tasks) > 1,
+                                       desc="suite jobs", unit="job"):
+                if isinstance(res, TaskFailure):
+                    log.error("suite job %s failed: %s", name, res)
+                    log.debug("%s", res.traceback)
+                    failures[name] = res
+                else:
+                    done[name] = res
+    if failures:
+        raise SuiteJobsFailed(failures)
+    return [done[n] for n in sorted(done, key=order.__getitem__)]
 
 
 def measure_spread(suite_path: str | Path, work_dir: str | Path, seeds: int = 3,
-                   shared_data: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
+                   shared_data: str | Path | None = None, progress: bool = True, executor: str | Any | None = None,
+                   workers: int = 1, scheduler: str | None = None) -> dict[str, Any]:
     """Rerun the suite's ``slam`` jobs with seeds ``0 .. seeds-1`` (into ``work_dir/s<k>``, with the ``synthesize``
     jobs whose outputs they read) and return, per ``slam`` entry and tracked figure, ``{"mean", "spread" (sample
     std), "n", "values"}`` — the run-to-run spread the baseline's relative tolerances come from
     (:func:`blurbench.evaluation.report.make_baseline`). ``work_dir`` must not lie inside a folder the leaderboard
-    collects (these runs are not entries)."""
+    collects (these runs are not entries). ``executor``, ``workers``, ``scheduler``: as :func:`run_suite` (one
+    executor for every seed)."""
     import numpy as np
 
     from .evaluation.report import TRACKED, collect, trackable
+    from .executor import open_executor
 
     if seeds < 2:
         raise ConfigError("measuring a spread needs at least 2 seeds")
     slam_names = {j.name for j in load_suite(suite_path) if j.kind == "slam"}
     per: dict[str, dict[str, list[float]]] = {}
+    with open_executor(executor, workers, scheduler) as ex:
+        for k in range(seeds):
+            run_suite(suite_path, Path(work_dir) / f"s{k}", shared_data, progress=progress, seed=k,
+                      kinds=("synthesize", "slam"), executor=ex)
     for k in range(seeds):
-        run_suite(suite_path, Path(work_dir) / f"s{k}", shared_data, progress=progress, seed=k,
-                  kinds=("synthesize", "slam"))
         for e in collect([Path(work_dir) / f"s{k}"]):
             if e.name not in slam_names:
                 continue

@@ -39,6 +39,7 @@ FLOOR = frozenset({
     "blurbench.ssim",  # SSIM (evaluation metric and the differentiable mapping-loss term)
     "blurbench.lazy",  # modules imported on first use
     "blurbench.motion",  # the camera motion model: constant velocity, exposure poses, sub-frame instants
+    "blurbench.executor",  # run many independent tasks: local, processes, dask
 })
 """The floor (ARCHITECTURE.md, Layers): shared modules without domain knowledge. They import only each other, and
 they are all that :data:`RASTER_MAY_IMPORT` allows the rasteriser."""

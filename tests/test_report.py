@@ -168,3 +168,121 @@ def test_suite_files_are_checked_before_any_job_runs(tmp_path):
         assert not (tmp_path / "work").exists()
     with pytest.raises(ConfigError, match="suite file not found"):
         S.load_suite(tmp_path / "nope.yaml")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the HTML page (blurbench.evaluation.page)
+
+
+def _fake_run(root, name, seed=0, n=30, kind="synthetic", classes=("sharp", "deblurred", "failed"), renders=3):
+    """A run folder in the layout of ``blurbench slam`` (trajectory.txt, eval/groundtruth.txt, frames.csv, renders/,
+    renders_heldout/ with their ground truth), evaluated by ``blurbench eval``'s library call."""
+    import numpy as np
+
+    from blurbench.evaluation.run import EvalConfig, evaluate, write_results
+    from blurbench.geometry import se3_exp
+    from blurbench.io import write_image
+    from blurbench.slam.outputs import FRAMES_CSV_COLUMNS
+    from blurbench.trajectory import write_tum_trajectory
+
+    rng = np.random.default_rng(seed)
+    out = root / name
+    (out / "eval").mkdir(parents=True)
+    ts = 100.0 + 0.1 * np.arange(n)
+    gt = np.stack([se3_exp(np.r_[0.05 * k, 0.02 * np.sin(k / 3), 0.01 * k, 0.0, 0.01 * k, 0.0]) for k in range(n)])
+    off = se3_exp(np.r_[0.3, -0.2, 0.1, 0.05, -0.1, 0.2])  # a rigid offset the se3 alignment removes
+    est = np.stack([off @ T for T in gt])
+    est[:, :3, 3] += rng.normal(0, 0.002 * (seed + 1), (n, 3))
+    write_tum_trajectory(out / "eval" / "groundtruth.txt", ts, gt)
+    write_tum_trajectory(out / "trajectory.txt", ts, est)
+    res = evaluate(out / "trajectory.txt", out / "eval" / "groundtruth.txt", EvalConfig(alignment="se3"))
+    res["contract"]["data_kind"] = kind
+    res["contract"]["system"] = "blurbench slam"
+    write_results(res, out, plots=False)
+    rows = [",".join(FRAMES_CSV_COLUMNS)]
+    for k in range(n):
+        c = classes[k % len(classes)]
+        vals = {"index": k, "timestamp_s": f"{ts[k]:.6f}", "name": f"{k:05d}", "detector_score": 0.9 - 0.01 * k,
+                "threshold": 0.5 if k < n // 2 else 0.6, "class": c, "keyframe": int(k % 5 == 0)}
+        rows.append(",".join(str(vals.get(col, "")) for col in FRAMES_CSV_COLUMNS))
+    (out / "frames.csv").write_text("\n".join(rows) + "\n")
+    for sub in ("renders_heldout", "renders_heldout_gt", "renders", "renders_gt"):
+        for k in range(renders):
+            write_image(out / sub / f"{k:06d}.png", rng.integers(0, 255, (120, 160, 3), dtype=np.uint8))
+    return out
+
+
+def test_page_run_views_reuse_the_evaluation_and_show_every_figure(tmp_path):
+    import base64
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    from blurbench.evaluation import page as P
+
+    _fake_run(tmp_path, "slam/a", seed=0)
+    (tmp_path / "slam" / "bare").mkdir(parents=True)  # a run with its metrics only: table row, no view
+    (tmp_path / "slam" / "bare" / "metrics.json").write_text(json.dumps(
+        {"ate_rmse_m": 0.5, "alignment": "se3", "num_associated": 3, "contract": {"data_kind": "real"}}))
+    entries = rep.collect([tmp_path])
+    a = next(e for e in entries if e.name == "slam/a")
+    res = P.entry_evaluation(a)
+    # the alignment the eval recorded, redone: the same ATE and the same rotation, not a second implementation
+    assert res.ate["rmse"] == pytest.approx(a.metrics["ate_rmse_m"], rel=1e-12)
+    assert np.allclose(res.R_align, a.metrics["contract"]["R_align"])
+    frames = P.read_frames_csv(a.path / "frames.csv")
+    assert P._classes_at(frames, res.timestamps_s, 0.005)[:3] == ["sharp", "deblurred", "failed"]
+    v = P.run_view(a, P.PageBudget(max_renders=2, max_render_px=64, jpeg_quality=50))
+    assert not v.notes and len(v.figures) == 3  # top view, detector timeline, ATE timeline
+    assert [f.caption.split(",")[0] for f in v.figures] == ["top view against the ground truth",
+                                                           "detector score per frame", "position error per frame"]
+    assert len(v.renders) == 2 and "held-out" in v.renders_from  # held-out views preferred over keyframe renders
+    im = Image.open(io.BytesIO(v.renders[0].render))
+    assert im.format == "JPEG" and max(im.size) == 64  # downscaled (from 160 x 120)
+    assert "10 deblurred, 10 failed" in " ".join(v.facts)
+    html = rep.leaderboard_html(entries)
+    assert html.count("<section class='run'") == 1 and "id='run-slam-a'" in html
+    assert "href='#run-slam-a'" in html and "href='#run-slam-bare'" not in html
+    assert not re.search(r"(src|href)=['\"](https?:)?//", html)  # self-contained
+    for uri in re.findall(r"src='data:image/(?:png|jpeg);base64,([^']+)'", html):
+        Image.open(io.BytesIO(base64.b64decode(uri))).verify()
+    # the kinds stay in their own tables; numeric cells carry their sort key, missing ones an empty one
+    assert "<table class='lb' data-section='trajectories' data-kind='real'>" in html
+    assert "<table class='lb' data-section='trajectories' data-kind='synthetic'>" in html
+    assert "data-sort='500.0'" in html and "<td class='r' data-sort=''>—</td>" in html
+
+
+def test_page_notes_unreadable_files_instead_of_failing(tmp_path):
+    from blurbench.evaluation import page as P
+
+    run = _fake_run(tmp_path, "r", renders=0)
+    (run / "frames.csv").write_text("index,timestamp_s\n0,1.0\n")
+    (run / "trajectory.txt").write_text("not a trajectory\n")
+    v = P.run_view(rep.collect([tmp_path])[0])
+    assert any("frames.csv" in n and "missing column(s) detector_score, threshold, class" in n for n in v.notes)
+    assert any(n.startswith("trajectory not shown") and "trajectory.txt" in n for n in v.notes)
+    assert not v.figures and not v.renders
+
+
+def test_page_stays_under_its_cap_with_many_runs(tmp_path):
+    from blurbench.evaluation import page as P
+
+    for i in range(40):
+        _fake_run(tmp_path, f"slam/run{i:02d}", seed=i % 3, n=12, renders=4)
+    entries = rep.collect([tmp_path])
+    budget = P.PageBudget(max_total_bytes=300_000, max_table_rows=25, max_render_px=96)
+    html = rep.leaderboard_html(entries, budget=budget)
+    size = len(html.encode())
+    assert size <= budget.max_total_bytes
+    shown = html.count("<section class='run'")
+    assert 1 <= shown < 40
+    assert f"{40 - shown} run(s) summarised to their table rows" in html and "id='summarised'" in html
+    assert "15 more row(s) not shown" in html  # 40 rows, 25 shown
+    # the same runs with a cap that holds them all: every view, no note
+    big = rep.leaderboard_html(entries[:3], budget=P.PageBudget())
+    assert big.count("<section class='run'") == 3 and "summarised" not in big
+    with pytest.raises(rep.ConfigError, match="the tables alone take"):
+        rep.leaderboard_html(entries, budget=P.PageBudget(max_total_bytes=10_000))
+    with pytest.raises(rep.ConfigError, match="jpeg_quality"):
+        P.PageBudget(jpeg_quality=0)

@@ -96,6 +96,12 @@ def test_end_to_end_outputs_and_accuracy(demo_run):
     assert [p.name for p in (out / "renders_heldout").iterdir()] == ["000005.png"]
     h = m["heldout"]
     assert h["count"] == 1 and h["psnr_raw_db"] <= h["psnr_db"] + 1e-9
+    from blurbench.evaluation.stlpips import stlpips_status
+
+    if stlpips_status("alex")[0]:  # the perceptual column of the held-out views (the test extra has its weights)
+        assert 0.0 < h["st_lpips"] < 1.0, h
+    else:
+        assert h["st_lpips"] is None and h["st_lpips_note"], h
     assert DEMO_HELDOUT_PSNR_RANGE_DB[0] < h["psnr_db"] < DEMO_HELDOUT_PSNR_RANGE_DB[1], h["psnr_db"]
     assert m["contract"]["data_kind"] == "synthetic" and "never a keyframe" in m["contract"]["heldout"]
     assert "exposure_fraction" in rows[0]

@@ -16,13 +16,15 @@ the per-figure standard deviation (``reports/spread.json``), and ``--update-base
 Data kinds: every entry is ``synthetic`` (a rendered scene), ``semi-synthetic`` (real frames, synthesized blur),
 ``real`` or ``unspecified`` (from the suite job's ``data_kind``, else the result's contract); the leaderboard has one
 table per kind and never ranks one kind against another.
+
+Both outputs are made from :func:`leaderboard_tables` (:class:`Table` / :class:`Cell`: text and sort key): the
+Markdown here, the HTML page (sortable and kind-filtered tables, a view of every run with its files, bounded in size)
+in :mod:`blurbench.evaluation.page`.
 """
 
 from __future__ import annotations
 
-import base64
 import csv
-import html
 import json
 import time
 from dataclasses import dataclass, field
@@ -150,125 +152,160 @@ DATA_KIND_TITLES = {"real": "real data", "semi-synthetic": "semi-synthetic data 
                     "synthetic": "synthetic data (rendered scenes)", "unspecified": "data of unspecified kind"}
 
 
-def leaderboard_markdown(entries: list[Entry], title: str = "blurbench leaderboard") -> str:
+KINDS_ORDER = ("real", "semi-synthetic", "synthetic", "unspecified")
+
+
+@dataclass
+class Cell:
+    """One table cell: its text and the key a page sorts it by (a number; None: missing, sorted last; a string: sort
+    by text)."""
+
+    text: str
+    sort: float | str | None
+
+
+@dataclass
+class Table:
+    """One leaderboard table (the Markdown and the HTML page are both made from these). ``section``:
+    ``trajectories``, ``renderings``, ``ranking`` or ``paper``; ``kind``: the data kind of every row (None for the
+    study and the paper's figures); ``align``: per column ``l`` or ``r``; ``row_entries``: the entry name of each row
+    (None for the paper's rows)."""
+
+    section: str
+    kind: str | None
+    title: str
+    columns: list[str]
+    align: list[str]
+    rows: list[list[Cell]] = field(default_factory=list)
+    row_entries: list[str | None] = field(default_factory=list)
+
+
+def _num(v: Any, digits: int, scale: float = 1.0) -> Cell:
+    if v is None or not isinstance(v, (int, float)) or isinstance(v, bool):
+        return Cell(_fmt(v, digits), None)
+    x = scale * float(v)
+    return Cell(_fmt(x, digits) if isinstance(x, float) else str(x), x)
+
+
+def _txt(v: Any) -> Cell:
+    t = _fmt(v)
+    return Cell(t, t.lower())
+
+
+def _heldout_or_keyframe_psnr(e: Entry) -> float | None:
+    h = e.metrics.get("heldout") or {}
+    return h.get("psnr_db") if h.get("psnr_db") is not None else e.metrics.get("psnr_db")
+
+
+def leaderboard_tables(entries: list[Entry]) -> list[Table]:
+    """Every table of the leaderboard, in page order: trajectories and renderings one table per data kind (best
+    first: lowest ATE, highest PSNR), the detector rankings, the paper's reference figures."""
+    tables: list[Table] = []
     traj = [e for e in entries if e.metrics.get("ate_rmse_m") is not None]
     imgs = [e for e in entries if e.metrics.get("psnr_db") is not None or
             (e.metrics.get("heldout") or {}).get("psnr_db") is not None]
-    lines = [f"# {title}", "", f"Generated {time.strftime('%Y-%m-%d %H:%M:%S')} by `blurbench report`. Figures "
-             "measured here are ours; the paper's are in the last table, labelled as such. Each table holds one kind "
-             "of data: results on rendered scenes are never ranked against real footage.", ""]
-    for kind in ("real", "semi-synthetic", "synthetic", "unspecified"):
+    for kind in KINDS_ORDER:
         rows = [e for e in traj if entry_data_kind(e) == kind]
         if not rows:
             continue
-        lines += [f"## Trajectories — {DATA_KIND_TITLES[kind]}", "",
-                  "| entry | source | alignment | poses | ATE RMSE (mm) | ATE mean (mm) | ATE max (mm) | "
-                  "RPE trans RMSE (mm) | RPE rot RMSE (°) |",
-                  "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+        t = Table("trajectories", kind, f"Trajectories — {DATA_KIND_TITLES[kind]}",
+                  ["entry", "source", "alignment", "poses", "ATE RMSE (mm)", "ATE mean (mm)", "ATE max (mm)",
+                   "RPE trans RMSE (mm)", "RPE rot RMSE (°)"], list("lllrrrrrr"))
         for e in sorted(rows, key=lambda e: (e.metrics["ate_rmse_m"], e.name)):
             m = e.metrics
-            mm = [_fmt(None if m.get(k) is None else 1000.0 * m[k], 3)
-                  for k in ("ate_rmse_m", "ate_mean_m", "ate_max_m", "rpe_trans_rmse_m")]
-            lines.append(f"| {e.name} | {entry_source(e)} | {m.get('alignment')} | {m.get('num_associated')} | "
-                         f"{' | '.join(mm)} | {_fmt(m.get('rpe_rot_rmse_deg'), 3)} |")
-        lines.append("")
-    for kind in ("real", "semi-synthetic", "synthetic", "unspecified"):
+            t.rows.append([_txt(e.name), _txt(entry_source(e)), _txt(m.get("alignment")),
+                           _num(m.get("num_associated"), 0)]
+                          + [_num(m.get(k), 3, 1000.0) for k in ("ate_rmse_m", "ate_mean_m", "ate_max_m",
+                                                                  "rpe_trans_rmse_m")]
+                          + [_num(m.get("rpe_rot_rmse_deg"), 3)])
+            t.row_entries.append(e.name)
+        tables.append(t)
+    for kind in KINDS_ORDER:
         rows = [e for e in imgs if entry_data_kind(e) == kind]
         if not rows:
             continue
-        lines += [f"## Renderings — {DATA_KIND_TITLES[kind]}", "",
-                  "| entry | source | views | images | PSNR (dB) | SSIM | LPIPS | ST-LPIPS | exposure compensation |",
-                  "|---|---|---|---:|---:|---:|---:|---:|---|"]
-
-        def psnr_of(e):
-            h = e.metrics.get("heldout") or {}
-            return h.get("psnr_db") if h.get("psnr_db") is not None else e.metrics.get("psnr_db")
-
-        for e in sorted(rows, key=lambda e: (-(psnr_of(e) or 0.0), e.name)):
+        t = Table("renderings", kind, f"Renderings — {DATA_KIND_TITLES[kind]}",
+                  ["entry", "source", "views", "images", "PSNR (dB)", "SSIM", "LPIPS", "ST-LPIPS",
+                   "exposure compensation"], list("lllrrrrrl"))
+        for e in sorted(rows, key=lambda e: (-(_heldout_or_keyframe_psnr(e) or 0.0), e.name)):
             m = e.metrics
             c = m.get("contract", {}).get("images", {})
             h = m.get("heldout") or {}
             if h.get("psnr_db") is not None:
-                lines.append(f"| {e.name} | {entry_source(e)} | held-out | {h.get('count', '—')} | "
-                             f"{_fmt(h['psnr_db'], 2)} | {_fmt(h.get('ssim'))} | {_fmt(h.get('lpips'))} | "
-                             f"{_fmt(h.get('st_lpips'))} | "
-                             f"per-image affine (raw: {_fmt(h.get('psnr_raw_db'), 2)} dB) |")
+                t.rows.append([_txt(e.name), _txt(entry_source(e)), _txt("held-out"), _num(h.get("count", "—"), 0),
+                               _num(h["psnr_db"], 2), _num(h.get("ssim"), 4), _num(h.get("lpips"), 4),
+                               _num(h.get("st_lpips"), 4),
+                               _txt(f"per-image affine (raw: {_fmt(h.get('psnr_raw_db'), 2)} dB)")])
+                t.row_entries.append(e.name)
             if m.get("psnr_db") is not None:
                 views = "keyframes (trained on)" if entry_source(e) == "blurbench slam" else "all frames"
-                lines.append(f"| {e.name} | {entry_source(e)} | {views} | {c.get('count', '—')} | "
-                             f"{_fmt(m['psnr_db'], 2)} | {_fmt(m.get('ssim'))} | {_fmt(m.get('lpips'))} | "
-                             f"{_fmt(m.get('st_lpips'))} | "
-                             f"{c.get('exposure_compensation', '—')} |")
-        lines.append("")
-    rankings = [e for e in entries if e.metrics.get("kind") == "ranking"]
-    for e in rankings:
-        rows = e.metrics["ranking"][:10]  # ranking.csv is sorted by consistency
-        if rows:
-            lines += [f"## Blur-detector ranking: {e.name} (top 10 by consistency)", "",
-                      "| metric | accuracy (%) | Cohen's d | consistency | 95 % CI |", "|---|---:|---:|---:|---|"]
-            for r in rows:
-                if not r.get("consistency"):
-                    continue
-                lines.append(f"| {r['metric']} | {float(r['accuracy']):.2f} | {float(r['effect_size']):.2f} | "
-                             f"{float(r['consistency']):.2f} | [{float(r['consistency_ci_low']):.2f}, "
-                             f"{float(r['consistency_ci_high']):.2f}] |")
-            lines.append("")
-    lines += ["## Paper reference (Unblur-SLAM, CVPR 2026) — reported by the authors, not measured here", "",
-              "| benchmark | metric | Unblur-SLAM | others |", "|---|---|---:|---|"]
-    lines += [f"| {r['benchmark']} | {r['metric']} | {r['unblur_slam']} | {r['other']} |" for r in PAPER_REFERENCE]
-    return "\n".join(lines) + "\n"
-
-
-def leaderboard_html(entries: list[Entry], markdown_text: str, title: str = "blurbench leaderboard") -> str:
-    """A self-contained page: the tables (from the Markdown) and every entry's plots embedded as data URIs."""
-    body: list[str] = []
-    table: list[str] = []
-
-    def flush():
-        if table:
-            rows = [r.strip().strip("|").split("|") for r in table if not set(r.replace("|", "").strip()) <= set("-:")]
-            head, rest = rows[0], rows[1:]
-            body.append("<table><thead><tr>" + "".join(f"<th>{html.escape(c.strip())}</th>" for c in head) +
-                        "</tr></thead><tbody>" + "".join("<tr>" + "".join(f"<td>{html.escape(c.strip())}</td>"
-                                                                         for c in r) + "</tr>" for r in rest) +
-                        "</tbody></table>")
-            table.clear()
-
-    for line in markdown_text.splitlines():
-        if line.startswith("|"):
-            table.append(line)
+                t.rows.append([_txt(e.name), _txt(entry_source(e)), _txt(views), _num(c.get("count", "—"), 0),
+                               _num(m["psnr_db"], 2), _num(m.get("ssim"), 4), _num(m.get("lpips"), 4),
+                               _num(m.get("st_lpips"), 4), _txt(c.get("exposure_compensation", "—"))])
+                t.row_entries.append(e.name)
+        tables.append(t)
+    for e in (e for e in entries if e.metrics.get("kind") == "ranking"):
+        rows = [r for r in e.metrics["ranking"][:10] if r.get("consistency")]  # ranking.csv is sorted by consistency
+        if not e.metrics["ranking"][:10]:
             continue
-        flush()
-        if line.startswith("## "):
-            body.append(f"<h2>{html.escape(line[3:])}</h2>")
-        elif line.startswith("# "):
-            body.append(f"<h1>{html.escape(line[2:])}</h1>")
-        elif line.strip():
-            body.append(f"<p>{html.escape(line)}</p>")
-    flush()
-    figs = [e for e in entries if e.plots]
-    if figs:
-        body.append("<h2>Plots</h2>")
-        for e in figs:
-            body.append(f"<h3>{html.escape(e.name)}</h3><div class='figs'>")
-            for p in e.plots:
-                data = base64.b64encode(p.read_bytes()).decode("ascii")
-                body.append(f"<figure><img alt='{html.escape(p.name)}' src='data:image/png;base64,{data}'>"
-                            f"<figcaption>{html.escape(p.name)}</figcaption></figure>")
-            body.append("</div>")
-    style = ("body{font-family:system-ui,sans-serif;margin:2em;max-width:1200px}table{border-collapse:collapse;"
-             "margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}td:first-child,"
-             "th:first-child{text-align:left}th{background:#f3f3f3}.figs{display:flex;flex-wrap:wrap;gap:12px}"
-             "figure{margin:0}img{max-width:380px;border:1px solid #ddd}")
-    return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-            f"<style>{style}</style></head><body>{''.join(body)}</body></html>\n")
+        t = Table("ranking", None, f"Blur-detector ranking: {e.name} (top 10 by consistency)",
+                  ["metric", "accuracy (%)", "Cohen's d", "consistency", "95 % CI"], list("lrrrl"))
+        for r in rows:
+            lo, hi = float(r["consistency_ci_low"]), float(r["consistency_ci_high"])
+            t.rows.append([_txt(r["metric"]), _num(float(r["accuracy"]), 2), _num(float(r["effect_size"]), 2),
+                           _num(float(r["consistency"]), 2), Cell(f"[{lo:.2f}, {hi:.2f}]", lo)])
+            t.row_entries.append(e.name)
+        tables.append(t)
+    t = Table("paper", None, "Paper reference (Unblur-SLAM, CVPR 2026) — reported by the authors, not measured here",
+              ["benchmark", "metric", "Unblur-SLAM", "others"], list("llrl"))
+    for r in PAPER_REFERENCE:
+        u = r["unblur_slam"]
+        t.rows.append([_txt(r["benchmark"]), _txt(r["metric"]),
+                       Cell(str(u), float(u) if isinstance(u, (int, float)) else str(u)), _txt(r["other"])])
+        t.row_entries.append(None)
+    tables.append(t)
+    return tables
 
 
-def write_leaderboard(entries: list[Entry], out_dir: str | Path) -> tuple[Path, Path]:
+LEADERBOARD_INTRO = ("Figures measured here are ours; the paper's are in the last table, labelled as such. Each table "
+                     "holds one kind of data: results on rendered scenes are never ranked against real footage.")
+
+
+def table_markdown(t: Table) -> list[str]:
+    """A table's Markdown lines (heading, header, rows, blank line)."""
+    lines = [f"## {t.title}", "", "| " + " | ".join(t.columns) + " |",
+             "|" + "|".join("---:" if a == "r" else "---" for a in t.align) + "|"]
+    lines += ["| " + " | ".join(c.text for c in row) + " |" for row in t.rows]
+    return lines + [""]
+
+
+def leaderboard_markdown(entries: list[Entry], title: str = "blurbench leaderboard") -> str:
+    lines = [f"# {title}", "", f"Generated {time.strftime('%Y-%m-%d %H:%M:%S')} by `blurbench report`. "
+             + LEADERBOARD_INTRO, ""]
+    for t in leaderboard_tables(entries):
+        lines += table_markdown(t)
+    return "\n".join(lines[:-1]) + "\n"
+
+
+def leaderboard_html(entries: list[Entry], title: str = "blurbench leaderboard", budget=None) -> str:
+    """The self-contained page (:func:`blurbench.evaluation.page.leaderboard_page`): the tables, sortable and
+    filterable by data kind, and a view of every run that has its files, within ``budget`` (a
+    :class:`~blurbench.evaluation.page.PageBudget`; default sizes when None)."""
+    from .page import leaderboard_page
+
+    return leaderboard_page(entries, leaderboard_tables(entries), title=title, budget=budget)
+
+
+def write_leaderboard(entries: list[Entry], out_dir: str | Path, budget=None, progress: bool = True
+                      ) -> tuple[Path, Path]:
+    """``leaderboard.md`` and ``index.html`` in ``out_dir``."""
+    from .page import leaderboard_page
+
     out = Path(out_dir)
     md = leaderboard_markdown(entries)
     write_text_atomic(out / "leaderboard.md", md)
-    write_text_atomic(out / "index.html", leaderboard_html(entries, md))
+    write_text_atomic(out / "index.html", leaderboard_page(entries, leaderboard_tables(entries), budget=budget,
+                                                           progress=progress))
     return out / "leaderboard.md", out / "index.html"
 
 

@@ -12,6 +12,7 @@ from . import nriqa  # noqa: E402,F401  (BRISQUE, NIQE, PIQE, entropy)
 from . import sharpness_edges  # noqa: E402,F401  (CPBD, JNB, Marziliano, Crete-Roffet, S3, spectral)
 from . import sharpness_local  # noqa: E402,F401  (LPC-SI, FISH, MLV, SI, Q-metric, LBP, wavelet)
 from . import deep  # noqa: E402,F401  (optional: pyiqa and user ONNX models)
+from . import learned  # noqa: E402,F401  (the shipped learned detector, learned_cnn, via onnxruntime)
 
 __all__ = ["REGISTRY", "Metric", "MetricSpec", "MetricUnavailable", "MetricUndefined", "create_metric",
            "list_metrics", "prepare", "register_metric", "resolve"]

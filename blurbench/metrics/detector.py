@@ -23,6 +23,12 @@ required, the rest optional — written when known):
 ``created``            local time the study wrote the file, ``YYYY-MM-DDTHH:MM:SS``
 ``blurbench``          the blurbench version that wrote it
 ``data``               the sources of the study's pairs (sorted names)
+``sources``            per source of the study's labelled images: ``{name: {"sharp", "blurry": counts, "tpr",
+                       "tnr", "balanced_accuracy": fractions at this file's threshold, null for a class the
+                       source lacks}}`` (how the threshold does on each kind of data)
+``transfer``           threshold transfer, leave one source out: ``{"method": text, "held_out": {name:
+                       {"threshold": number (the metric's units, calibrated on all other sources), "sharp",
+                       "blurry": counts, "tpr", "tnr", "balanced_accuracy": fractions or null}}}``
 =====================  ==========================================================================================
 
 Reading (:meth:`DetectorFile.load`, :meth:`DetectorFile.from_json`) validates every field and raises
@@ -51,7 +57,11 @@ CALIBRATION_METHOD = ("maximum balanced accuracy over the pooled sharp (positive
 """How :func:`blurbench.metrics.study.calibrate_threshold` chooses the threshold (the ``calibration.method`` text)."""
 
 _KEYS = ("schema", "metric", "lower_better", "threshold", "blurry_when", "rule", "calibration", "consistency",
-         "accuracy", "effect_size", "created", "blurbench", "data")
+         "accuracy", "effect_size", "created", "blurbench", "data", "sources", "transfer")
+_RATE_KEYS = ("sharp", "blurry", "tpr", "tnr", "balanced_accuracy")
+TRANSFER_METHOD = ("leave one source out: the maximum-balanced-accuracy threshold of all other sources' images, "
+                   "tested on the held-out source")
+"""The ``transfer.method`` text :mod:`blurbench.metrics.rank` writes."""
 _CALIBRATION_KEYS = ("method", "balanced_accuracy", "tpr", "tnr", "auc", "pairs")
 
 
@@ -89,6 +99,10 @@ class DetectorFile:
     blurbench: str | None = None
     """The version of blurbench that wrote the file."""
     data: tuple[str, ...] | None = None
+    sources: dict[str, dict[str, Any]] | None = None
+    """Per source: counts and the rates of this threshold (module docstring)."""
+    transfer: dict[str, Any] | None = None
+    """Leave-one-source-out threshold transfer (module docstring)."""
     schema: str = field(default=SCHEMA)
 
     def __post_init__(self) -> None:
@@ -115,6 +129,12 @@ class DetectorFile:
                 d[k] = getattr(self, k)
         if self.data is not None:
             d["data"] = list(self.data)
+        if self.sources is not None:
+            d["sources"] = {k: {r: _finite_or_none(v[r]) for r in _RATE_KEYS} for k, v in self.sources.items()}
+        if self.transfer is not None:
+            d["transfer"] = {"method": self.transfer["method"], "held_out": {
+                k: {"threshold": v["threshold"], **{r: _finite_or_none(v[r]) for r in _RATE_KEYS}}
+                for k, v in self.transfer["held_out"].items()}}
         return d
 
     def to_json(self) -> str:
@@ -182,6 +202,13 @@ class DetectorFile:
                 raise bad(k, f"must be text, got {d[k]!r}")
         if "data" in d and (not isinstance(d["data"], list) or not all(isinstance(x, str) for x in d["data"])):
             raise bad("data", f"must be a list of source names, got {d['data']!r}")
+        if "sources" in d:
+            _check_rate_map(d["sources"], "sources", bad)
+        if "transfer" in d:
+            tr = d["transfer"]
+            if not isinstance(tr, dict) or sorted(tr) != ["held_out", "method"] or not isinstance(tr["method"], str):
+                raise bad("transfer", f"must be an object {{\"method\": text, \"held_out\": {{...}}}}, got {tr!r}")
+            _check_rate_map(tr["held_out"], "transfer.held_out", bad, threshold=True)
         if "blurry_when" in d and d["blurry_when"] not in BLURRY_WHEN:
             raise bad("blurry_when", f"blurry_when is {d['blurry_when']!r}, not 'below' or 'above'")
         if registry:  # before the consistency of blurry_when with lower_better: the registry knows the polarity
@@ -189,7 +216,8 @@ class DetectorFile:
         try:
             out = cls(d["metric"], d["lower_better"], float(d["threshold"]), d.get("blurry_when"), cal,
                       *(float(d[k]) if k in d else None for k in ("consistency", "accuracy", "effect_size")),
-                      d.get("created"), d.get("blurbench"), tuple(d["data"]) if "data" in d else None)
+                      d.get("created"), d.get("blurbench"), tuple(d["data"]) if "data" in d else None,
+                      d.get("sources"), d.get("transfer"))
         except _FieldError as e:
             raise bad(e.key, e.msg) from None
         if "rule" in d and d["rule"] != out.rule:
@@ -243,6 +271,28 @@ class _FieldError(ValueError):
     def __init__(self, key: str, msg: str):
         super().__init__(f"field {key!r}: {msg}")
         self.key, self.msg = key, msg
+
+
+def _finite_or_none(v: Any) -> Any:
+    return None if isinstance(v, float) and not math.isfinite(v) else v
+
+
+def _check_rate_map(m: Any, key: str, bad, threshold: bool = False) -> None:
+    """``{source: {"sharp", "blurry": counts, "tpr", "tnr", "balanced_accuracy": fraction | null[, "threshold"]}}``."""
+    keys = sorted(_RATE_KEYS + (("threshold",) if threshold else ()))
+    if not isinstance(m, dict):
+        raise bad(key, f"must be an object keyed by source name, got {m!r}")
+    for name, v in m.items():
+        if not isinstance(v, dict) or sorted(v) != keys:
+            raise bad(f"{key}.{name}", f"must be an object with exactly {', '.join(keys)}, got {v!r}")
+        for c in ("sharp", "blurry"):
+            if not isinstance(v[c], int) or isinstance(v[c], bool) or v[c] < 0:
+                raise bad(f"{key}.{name}.{c}", f"must be a count (integer >= 0), got {v[c]!r}")
+        for r in ("tpr", "tnr", "balanced_accuracy"):
+            if v[r] is not None and (not _is_number(v[r]) or not 0.0 <= v[r] <= 1.0):
+                raise bad(f"{key}.{name}.{r}", f"must be a fraction in [0, 1] or null, got {v[r]!r}")
+        if threshold and (not _is_number(v["threshold"]) or not math.isfinite(v["threshold"])):
+            raise bad(f"{key}.{name}.threshold", f"must be a finite number, got {v['threshold']!r}")
 
 
 def _is_number(v: Any) -> bool:

@@ -6,12 +6,19 @@ Inputs (:func:`load_pairs`):
   beside the images, as written by ``blurbench synthesize --pairs``;
 - a folder with ``sharp/`` and ``blur/`` (or ``blurry/``) sub-folders whose files share names;
 - a sequence plus sharp-frame annotations (one 0-based frame index per line, like the I2-SLAM lists): every
-  other frame is paired with the nearest annotated sharp frame in time (within ``max_gap_s``).
+  other frame is paired with the nearest annotated sharp frame in time (within ``max_gap_s``);
+- the Levin et al. camera-shake benchmark layout (``gt/imX.png``, ``imX_kernelY_img.png``).
+
+Unpaired labelled images (:func:`load_labels`: ``sharp=DIR``, ``blurry=DIR`` or a CSV; :func:`labels_from_frame_lists`
+for published sharp-frame lists) join the detector-user statistics (:func:`detector_study`) only.
 
 Outputs (``--out DIR``): ``scores.csv`` (pair, metric, sharp_score, blur_score), ``ranking.csv``,
 ``ranking_by_group.csv`` (by blur type, by blur-amount tercile, by source), ``ranking.md``,
 ``consistency.png``, ``distributions.png``, ``roc.png`` + ``roc.csv`` (the winner's ROC) and ``detector.json``
-(the format: :mod:`blurbench.metrics.detector`).
+(the format: :mod:`blurbench.metrics.detector`); the detector-user study (:func:`write_detector_study`):
+``detection.csv`` / ``.md``, ``by_source.csv``, ``by_amount.csv``, ``transfer.csv``, ``robustness.csv``,
+``timing.csv``, ``roc_by_source.png``, ``accuracy_vs_amount.png``, ``transfer.png``. ``ranking_by_group.csv`` also
+groups by graded amount (pairs.csv ``amount_px``), by type × amount and by sensor condition.
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ import csv
 import io as _io
 import logging
 import math
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +38,7 @@ import numpy as np
 from .. import __version__
 from ..errors import ConfigError, DataFormatError, DataMissingError
 from ..io import IMAGE_EXTENSIONS, atomic_path, write_text_atomic
-from .detector import CALIBRATION_METHOD, Calibration, DetectorFile
+from .detector import CALIBRATION_METHOD, TRANSFER_METHOD, Calibration, DetectorFile
 from .registry import resolve
 from .scoring import default_cache_path, offline_panel, score_files
 from .study import calibrate_threshold, pair_statistics, rank
@@ -46,6 +54,10 @@ class Pair:
     blur_type: str = "unknown"
     amount: float | None = None
     source: str = ""
+    grade_px: float | None = None
+    """The graded amount asked for (pairs.csv ``amount_px``; synthesize ``--pair-amounts``), pixels."""
+    condition: str = ""
+    """The sensor condition of both images (pairs.csv ``condition``: clean, noise, jpeg, noise+jpeg)."""
 
 
 def _pairs_from_csv(root: Path) -> list[Pair]:
@@ -62,8 +74,13 @@ def _pairs_from_csv(root: Path) -> list[Pair]:
                 amount = float(amt) if amt not in (None, "") else None
             except ValueError:
                 raise DataFormatError(path, f"blur_amount_px {amt!r} is not a number", line=lineno) from None
+            g = r.get("amount_px") or None
+            try:
+                grade = float(g) if g not in (None, "") else None
+            except ValueError:
+                raise DataFormatError(path, f"amount_px {g!r} is not a number", line=lineno) from None
             pairs.append(Pair(Path(r["blur"]).stem, root / r["sharp"], root / r["blur"], r.get("blur_type") or
-                              "unknown", amount, r.get("source") or root.name))
+                              "unknown", amount, r.get("source") or root.name, grade, r.get("condition") or ""))
     return pairs
 
 
@@ -78,6 +95,25 @@ def _pairs_from_folders(root: Path) -> list[Pair]:
     if lonely:
         log.warning("%s: %d image(s) without a partner ignored: %s", root, len(lonely), ", ".join(lonely[:5]))
     return [Pair(n, sharp[n], blur[n], "unknown", None, root.name) for n in names]
+
+
+LEVIN_BLURRED = re.compile(r"^(im\d+)_kernel(\d+)_img$")
+"""Blurred images of the Levin et al. (CVPR 2009) camera-shake benchmark: ``imX_kernelY_img.png`` = ``gt/imX.png``
+convolved with the recorded hand-shake kernel ``gt/kernelY.png``."""
+
+
+def _is_levin(root: Path) -> bool:
+    return (root / "gt").is_dir() and any(LEVIN_BLURRED.match(p.stem) for p in root.glob("*.png"))
+
+
+def _pairs_from_levin(root: Path) -> list[Pair]:
+    """Each blurred image of the Levin benchmark against its sharp ground truth (real camera-shake kernels)."""
+    pairs = []
+    for p in sorted(root.glob("*.png")):
+        mt = LEVIN_BLURRED.match(p.stem)
+        if mt:
+            pairs.append(Pair(p.stem, root / "gt" / f"{mt.group(1)}.png", p, "camera_shake", None, root.name))
+    return pairs
 
 
 def _pairs_from_annotations(seq_arg: str, annotations: Path, max_gap_s: float) -> list[Pair]:
@@ -128,11 +164,14 @@ def load_pairs(path: str | Path, annotations: str | Path | None = None,
         pairs = _pairs_from_annotations(str(path), Path(annotations), max_gap_s)
     elif (root / "pairs.csv").is_file():
         pairs = _pairs_from_csv(root)
+    elif _is_levin(root):
+        pairs = _pairs_from_levin(root)
     elif (root / "sharp").is_dir() and any((root / n).is_dir() for n in ("blur", "blurry")):
         pairs = _pairs_from_folders(root)
     else:
         raise DataMissingError(f"{root}: not a pair dataset", hint="give a folder with pairs.csv, or sharp/ and blur/ "
-                               "sub-folders, or a sequence with --sharp-frames FILE")
+                               "sub-folders, or the Levin camera-shake layout (gt/imX.png, imX_kernelY_img.png), or "
+                               "a sequence with --sharp-frames FILE")
     missing = sorted({str(p) for pr in pairs for p in (pr.sharp, pr.blur) if not p.is_file()})
     if missing:
         raise DataMissingError(f"{len(missing)} image(s) of the pair dataset are missing:\n  " +
@@ -164,6 +203,11 @@ def _groups(pairs: list[Pair]) -> dict[str, list[int]]:
     for k, p in enumerate(pairs):
         g.setdefault(f"blur_type={p.blur_type}", []).append(k)
         g.setdefault(f"source={p.source}", []).append(k)
+        if p.grade_px is not None:
+            g.setdefault(f"amount_px={p.grade_px:g}", []).append(k)
+            g.setdefault(f"blur_type={p.blur_type},amount_px={p.grade_px:g}", []).append(k)
+        if p.condition:
+            g.setdefault(f"condition={p.condition}", []).append(k)
     amounts = np.array([p.amount if p.amount is not None else np.nan for p in pairs])
     ok = np.isfinite(amounts)
     if ok.sum() >= AMOUNT_GROUP_MIN_PAIRS:
@@ -178,24 +222,31 @@ def _groups(pairs: list[Pair]) -> dict[str, list[int]]:
 
 def rank_metrics(pairs: list[Pair], out_dir: str | Path, metrics: list[str] | None = None, workers: int = 1,
                  n_boot: int = 1000, seed: int = 0, cache: Path | None | str = "default",
-                 progress: bool = True, inputs: dict[str, Any] | None = None) -> dict[str, Any]:
+                 progress: bool = True, inputs: dict[str, Any] | None = None, executor: str | Any | None = None,
+                 scheduler: str | None = None, labelled: list[LabelledImage] | None = None,
+                 timing: bool = True) -> dict[str, Any]:
     """Run the study on ``pairs`` and write every output into ``out_dir``, ``config.yaml`` (these arguments)
     included; returns the summary. ``inputs``: where the pairs came from (e.g. the :func:`load_pairs` arguments),
-    recorded at the top of ``config.yaml``."""
+    recorded at the top of ``config.yaml``. ``labelled``: unpaired labelled images (:func:`load_labels`) for the
+    detector statistics (:func:`detector_study`); ``timing``: time every metric per frame (:func:`time_metrics`).
+    ``workers``, ``executor``, ``scheduler``: where the images are scored
+    (:func:`blurbench.metrics.scoring.score_files`); the outputs do not depend on them."""
     import yaml
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "config.yaml", yaml.safe_dump(
-        {**(inputs or {}), "num_pairs": len(pairs), "metrics": list(metrics) if metrics else "offline panel",
-         "bootstrap": n_boot, "seed": seed, "workers": workers,
+        {**(inputs or {}), "num_pairs": len(pairs), "labelled_images": len(labelled or []),
+         "metrics": list(metrics) if metrics else "offline panel", "bootstrap": n_boot, "seed": seed,
+         "workers": workers,
          "cache": str(cache) if cache not in (None, "default") else cache is not None}, sort_keys=False))
     names = [resolve(m).name for m in (metrics or offline_panel())]
     if not names:
         raise ConfigError("no metric to rank")
-    files = sorted({p.sharp for p in pairs} | {p.blur for p in pairs})
+    files = sorted({p.sharp for p in pairs} | {p.blur for p in pairs} | {x.path for x in labelled or []})
     cache_path = default_cache_path() if cache == "default" else (Path(cache) if cache else None)
-    rows = score_files(files, names, workers=workers, cache=cache_path, progress=progress)
+    rows = score_files(files, names, workers=workers, cache=cache_path, progress=progress, executor=executor,
+                       scheduler=scheduler)
     by_file = {r["image"]: r for r in rows}
 
     scores_buf = _io.StringIO()
@@ -243,6 +294,11 @@ def rank_metrics(pairs: list[Pair], out_dir: str | Path, metrics: list[str] | No
     _write_csv(out / "ranking_by_group.csv", group_rows, ["group", "metric", "n", "accuracy", "mean_improvement",
                                                           "sigma_delta", "effect_size", "consistency"])
 
+    images = labelled_images(pairs, labelled)
+    values = {m: {k: (r[m] if r[m] is not None else math.nan) for k, r in by_file.items()} for m in names}
+    study = detector_study(images, values, names, _graded_pair_accuracy(pairs, names, normalised))
+    order = [r["metric"] for r in ranking]
+
     best = next((r for r in ranking if r.get("n")), None)
     detector = None
     if best is not None:
@@ -254,14 +310,58 @@ def rank_metrics(pairs: list[Pair], out_dir: str | Path, metrics: list[str] | No
             calibration=Calibration(CALIBRATION_METHOD, th.balanced_accuracy, th.tpr, th.tnr, th.auc, int(ok.sum())),
             consistency=float(best["consistency"]), accuracy=float(best["accuracy"]),
             effect_size=float(best["effect_size"]), created=time.strftime("%Y-%m-%dT%H:%M:%S"), blurbench=__version__,
-            data=tuple(sorted({p.source for p in pairs})))
+            data=tuple(sorted({p.source for p in pairs})),
+            sources=_source_rates(images, values[m], resolve(m).lower_better, th.threshold),
+            transfer={"method": TRANSFER_METHOD, "held_out": {
+                t["calibrated_on"][len("all but "):]: {k: t[k] for k in ("threshold", "sharp", "blurry", "tpr", "tnr",
+                                                                        "balanced_accuracy")}
+                for t in study["transfer"] if t["metric"] == m and t["calibrated_on"].startswith("all but ")}})
         detector.write(out / "detector.json")
         write_text_atomic(out / "roc.csv", "false_positive_rate,true_positive_rate\n" +
                           "".join(f"{a!r},{b!r}\n" for a, b in zip(th.roc_fpr, th.roc_tpr)))
         _plots(out, ranking, native, th, m)
     write_text_atomic(out / "ranking.md", ranking_markdown(ranking, len(pairs), detector))
+    timed = []
+    if timing and files:
+        timed = time_metrics(names, pairs[0].sharp if pairs else files[0], progress=progress)
+    write_detector_study(out, study, timed, order)
     return {"pairs": len(pairs), "metrics": len(names), "ranking": ranking,
-            "detector": detector.to_dict() if detector else None}
+            "detector": detector.to_dict() if detector else None, "detection": study["summary"]}
+
+
+def _graded_pair_accuracy(pairs: list[Pair], names: list[str], normalised) -> dict[str, dict[tuple[str, float], float]]:
+    """The paper's pair accuracy (%) per metric at every (blur type or ``"all"``, graded amount)."""
+    out: dict[str, dict[tuple[str, float], float]] = {}
+    grades = np.array([p.grade_px if p.grade_px is not None else np.nan for p in pairs])
+    types = np.array([p.blur_type for p in pairs])
+    if not np.isfinite(grades).any():
+        return out
+    for m in names:
+        out[m] = {}
+        for a in sorted(set(grades[np.isfinite(grades)].tolist())):
+            for typ in ("all", "motion", "defocus", "mixed"):
+                sel = (grades == a) & ((types == typ) if typ != "all" else True)
+                s, b = normalised(m, sel)
+                if len(s):
+                    out[m][(typ, a)] = pair_statistics(s, b)["accuracy"]
+    return out
+
+
+def _source_rates(images: list[LabelledImage], values: dict[str, float], lower_better: bool, threshold: float
+                  ) -> dict[str, dict[str, Any]]:
+    """Per source: the counts and rates of a native-unit ``threshold`` (the ``sources`` field of detector.json)."""
+    from .study import rates_at
+
+    sign = -1.0 if lower_better else 1.0
+    out = {}
+    for src in sorted({x.source for x in images}):
+        h = {lab: np.array([sign * values.get(str(x.path), math.nan) for x in images
+                            if x.source == src and x.label == lab]) for lab in LABELS}
+        s, b = (h[k][np.isfinite(h[k])] for k in LABELS)
+        r = rates_at(s, b, sign * threshold)
+        out[src] = {"sharp": len(s), "blurry": len(b), "tpr": r["tpr"], "tnr": r["tnr"],
+                    "balanced_accuracy": r["balanced_accuracy"] if len(s) and len(b) else math.nan}
+    return out
 
 
 def _write_csv(path: Path, rows: list[dict[str, Any]], cols: list[str]) -> None:
@@ -348,3 +448,400 @@ def _plots(out: Path, ranking, native, th, best: str) -> None:
 def _save(fig, path: Path) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the detector study (issue 13): unpaired labels, per source / per amount, transfer, detection limit, robustness,
+# time per frame. Every image of a pair is also a labelled image (sharp / blurry); unpaired labelled images (real
+# frames with published sharp lists, real blurry photographs without a sharp partner) join those statistics only.
+
+LABELS = ("sharp", "blurry")
+TIMING_SIZES = ((320, 240), (640, 480))
+"""Frame sizes (width, height) at which the study times every metric."""
+TIMING_CALLS = 3
+"""Timed calls per metric and size (after one untimed warm-up call); the study reports their median."""
+TOP_PLOTTED = 4
+"""Metrics (the ranking's first) drawn in the per-source ROC and accuracy-vs-amount plots."""
+LOSO_MIN_IMAGES = 5
+"""Held-out sources with fewer labelled images are tested (transfer.csv) but left out of ``loso_worst``."""
+
+
+@dataclass(frozen=True)
+class LabelledImage:
+    """One image with a blur label (``"sharp"`` or ``"blurry"``) and where it came from; ``amount`` is the graded
+    blur amount in pixels when known."""
+
+    path: Path
+    label: str
+    source: str
+    blur_type: str = "unknown"
+    amount: float | None = None
+    condition: str = ""
+
+
+def load_labels(spec: str | Path) -> list[LabelledImage]:
+    """Unpaired labelled images from ``LABEL=DIR`` (every image of the folder has that label, ``sharp`` or
+    ``blurry``; source = the folder's path below the data root, e.g. ``gopro_blurry_examples/blur_lin``) or from a
+    CSV file with columns ``image, label`` and optionally ``source, blur_type`` (paths relative to the file)."""
+    text = str(spec)
+    head, sep, tail = text.partition("=")
+    if sep and head in LABELS and not Path(text).is_file():
+        folder = Path(tail)
+        if not folder.is_dir():
+            raise DataMissingError(f"--labels {text}: folder {folder} not found")
+        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
+        if not files:
+            raise DataMissingError(f"--labels {text}: no images in {folder}")
+        source = folder.name if folder.parent.name in ("", ".") else f"{folder.parent.name}/{folder.name}"
+        return [LabelledImage(p, head, source, "natural" if head == "blurry" else "none") for p in files]
+    path = Path(text)
+    if not path.is_file():
+        raise DataMissingError(f"labels not found: {path}", hint="give LABEL=DIR (sharp=DIR or blurry=DIR) or a CSV "
+                               "file with columns image,label[,source,blur_type]")
+    out = []
+    with open(path, newline="", encoding="utf-8") as f:
+        reader = csv.DictReader(f)
+        if not reader.fieldnames or not {"image", "label"} <= set(reader.fieldnames):
+            raise DataFormatError(path, f"header {reader.fieldnames}", line=1,
+                                  expected="columns image, label (sharp|blurry) and optionally source, blur_type")
+        for lineno, r in enumerate(reader, start=2):
+            if r["label"] not in LABELS:
+                raise DataFormatError(path, f"label {r['label']!r}", line=lineno, expected="sharp or blurry")
+            img = path.parent / r["image"]
+            if not img.is_file():
+                raise DataMissingError(f"{path}, line {lineno}: image {img} not found")
+            out.append(LabelledImage(img, r["label"], r.get("source") or path.stem,
+                                     r.get("blur_type") or ("none" if r["label"] == "sharp" else "natural")))
+    if not out:
+        raise DataMissingError(f"{path}: no labelled image")
+    return out
+
+
+def labels_from_frame_lists(images: list[str | Path], positions: list[int], sharp_list: str | Path,
+                            keyframe_list: str | Path, source: str) -> list[LabelledImage]:
+    """Labels of real frames from published frame lists (the I2-SLAM lists): frame ``positions[k]`` (its 0-based
+    index in the sequence the lists count) is sharp when it is in ``sharp_list``, blurry when it is in
+    ``keyframe_list`` but not in ``sharp_list`` (a keyframe whose image was judged not clear), unlabelled
+    otherwise (left out)."""
+    def ints(p):
+        return {int(t) for t in Path(p).read_text().split() if t.strip().lstrip("-").isdigit()}
+
+    sharp, keys = ints(sharp_list), ints(keyframe_list)
+    out = []
+    for img, pos in zip(images, positions):
+        if pos in sharp:
+            out.append(LabelledImage(Path(img), "sharp", source, "none"))
+        elif pos in keys:
+            out.append(LabelledImage(Path(img), "blurry", source, "natural"))
+    return out
+
+
+def association_positions(images: list[str | Path], associations: str | Path) -> list[int]:
+    """0-based positions of image files named ``<timestamp>.png`` (TUM rgb names) in a TUM association or
+    ``rgb.txt`` list (first column: the rgb timestamp); a missing timestamp is a :class:`DataFormatError`."""
+    assoc = Path(associations)
+    stamps = [ln.split()[0] for ln in assoc.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    pos = {t: k for k, t in enumerate(stamps)}
+    out = []
+    for img in images:
+        stem = Path(img).stem
+        if stem not in pos:
+            raise DataFormatError(assoc, f"timestamp {stem} of {img} not listed", expected="one line per rgb frame, "
+                                  "its timestamp first")
+        out.append(pos[stem])
+    return out
+
+
+def write_labels(path: str | Path, labels: list[LabelledImage]) -> Path:
+    """A labels CSV (:func:`load_labels` reads it back); image paths written absolute."""
+    buf = _io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["image", "label", "source", "blur_type"])
+    for x in labels:
+        w.writerow([str(Path(x.path).resolve()), x.label, x.source, x.blur_type])
+    write_text_atomic(path, buf.getvalue())
+    return Path(path)
+
+
+def labelled_images(pairs: list[Pair], extra: list[LabelledImage] | None = None) -> list[LabelledImage]:
+    """Every image of ``pairs`` (sharp / blurry, with its pair's source, type, graded amount and condition) and
+    the ``extra`` ones, each file once; a file given two different labels is a :class:`DataFormatError`."""
+    seen: dict[str, LabelledImage] = {}
+    items = [LabelledImage(p.sharp, "sharp", p.source, "none", None, p.condition) for p in pairs] + \
+            [LabelledImage(p.blur, "blurry", p.source, p.blur_type, p.grade_px, p.condition) for p in pairs] + \
+            list(extra or [])
+    for x in items:
+        k = str(x.path)
+        if k in seen and seen[k].label != x.label:
+            raise DataFormatError(x.path, f"labelled both {seen[k].label} and {x.label}",
+                                  expected="one label per image")
+        seen.setdefault(k, x)
+    return list(seen.values())
+
+
+def time_metrics(names: list[str], image: Path, sizes=TIMING_SIZES, calls: int = TIMING_CALLS,
+                 progress: bool = True) -> list[dict[str, Any]]:
+    """Time per frame of every metric: ``image`` resized (area / cubic) to each ``(width, height)``, one untimed
+    warm-up call, then the median of ``calls`` timed calls (``time.perf_counter``, milliseconds, this process's
+    threads). Rows ``{"metric", "width", "height", "ms", "calls"}``; ``ms`` NaN when the metric fails there."""
+    import cv2
+
+    from ..io import read_rgb
+    from ..progress import progress_bar
+    from .registry import create_metric
+
+    src = read_rgb(image)
+    frames = {(w, h): cv2.resize(src, (w, h), interpolation=cv2.INTER_AREA if w < src.shape[1] else cv2.INTER_CUBIC)
+              for w, h in sizes}
+    rows = []
+    for m in progress_bar(names, desc="time per frame", unit="metric", enabled=progress):
+        metric = create_metric(m)
+        for (w, h), img in frames.items():
+            try:
+                metric(img)
+                ts = []
+                for _ in range(calls):
+                    t0 = time.perf_counter()
+                    metric(img)
+                    ts.append(time.perf_counter() - t0)
+                ms = 1000.0 * float(np.median(ts))
+            except Exception as e:  # a metric undefined at this size
+                log.info("timing %s at %dx%d failed: %s", m, w, h, e)
+                ms = math.nan
+            rows.append({"metric": m, "width": w, "height": h, "ms": ms, "calls": calls})
+    return rows
+
+
+def detector_study(images: list[LabelledImage], values: dict[str, dict[str, float]], names: list[str],
+                   pair_accuracy: dict[str, dict[tuple[str, float], float]] | None = None) -> dict[str, Any]:
+    """The detector-user statistics of every metric in ``names`` (:mod:`blurbench.metrics.study`):
+    ``values[metric][str(path)]`` = native score (missing / NaN: undefined, left out).
+
+    Returns ``{"summary": [row per metric], "by_source": rows, "by_amount": rows, "transfer": rows,
+    "robustness": rows, "roc": {metric: {source: (fpr, tpr)}}}``; thresholds in the metric's own units. Pooled:
+    every labelled image. Detection limit: the sharp images of graded pairs against their blurred images per
+    graded amount (all types; and per type). Robustness: the threshold calibrated on the ``clean`` graded
+    pairs, tested on the sharp images of every other condition."""
+    from .study import (detection_limit, false_blurry_rates, max_balanced_accuracy, operating_points, rates_at,
+                        roc_auc, threshold_transfer)
+
+    pair_accuracy = pair_accuracy or {}
+    out: dict[str, Any] = {"summary": [], "by_source": [], "by_amount": [], "transfer": [], "robustness": [],
+                           "roc": {}}
+    labels = np.array([x.label for x in images])
+    sources = np.array([x.source for x in images])
+    types = np.array([x.blur_type for x in images])
+    conds = np.array([x.condition for x in images])
+    grades = np.array([x.amount if x.amount is not None else np.nan for x in images])
+    # the graded sources: sharp images of pairs whose blurry partner carries a graded amount
+    graded_src = {x.source for x in images if x.amount is not None}
+    is_graded = np.isin(sources, sorted(graded_src)) if graded_src else np.zeros(len(images), dtype=bool)
+    for m in names:
+        sign = -1.0 if resolve(m).lower_better else 1.0
+        v = np.array([values[m].get(str(x.path), math.nan) for x in images], dtype=np.float64)
+        h = sign * v
+        ok = np.isfinite(h)
+        S, B = ok & (labels == "sharp"), ok & (labels == "blurry")
+        row: dict[str, Any] = {"metric": m, "images_sharp": int(S.sum()), "images_blurry": int(B.sum()),
+                               "images_undefined": int((~ok).sum())}
+        if S.any() and B.any():
+            best = max_balanced_accuracy(h[S], h[B])
+            row.update(auc=best["auc"], max_balanced_accuracy=best["balanced_accuracy"],
+                       threshold=sign * best["threshold"], tpr=best["tpr"], tnr=best["tnr"])
+        by_src: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        out["roc"][m] = {}
+        for src in sorted(set(sources.tolist())):
+            sel = sources == src
+            s_, b_ = h[S & sel], h[B & sel]
+            if not len(s_) and not len(b_):
+                continue
+            by_src[src] = (s_, b_)
+            r = {"metric": m, "source": src, "sharp": len(s_), "blurry": len(b_), "auc": roc_auc(s_, b_)}
+            if "threshold" in row:  # the pooled threshold on this source
+                pooled = rates_at(s_, b_, sign * row["threshold"])
+                r.update(tpr_at_pooled=pooled["tpr"], tnr_at_pooled=pooled["tnr"],
+                         balanced_accuracy_at_pooled=pooled["balanced_accuracy"] if len(s_) and len(b_) else math.nan)
+            if len(s_) and len(b_):
+                r["max_balanced_accuracy"] = max_balanced_accuracy(s_, b_)["balanced_accuracy"]
+                op = operating_points(s_, b_)
+                out["roc"][m][src] = ((1.0 - op.tnr)[::-1].tolist(), op.tpr[::-1].tolist())
+            out["by_source"].append(r)
+        for t in threshold_transfer(by_src):
+            out["transfer"].append({"metric": m, **t, "threshold": sign * t["threshold"]})
+        loso = [t for t in out["transfer"] if t["metric"] == m and t["calibrated_on"].startswith("all but ")
+                and t["sharp"] + t["blurry"] >= LOSO_MIN_IMAGES]
+        if loso:
+            worst = [t["balanced_accuracy"] if np.isfinite(t["balanced_accuracy"]) else
+                     (t["tpr"] if t["blurry"] == 0 else t["tnr"]) for t in loso]
+            row["loso_worst"] = float(np.nanmin(worst))
+            row["loso_worst_source"] = loso[int(np.nanargmin(worst))]["tested_on"]
+        # detection limit per graded amount (all types, then each type)
+        gs = S & is_graded
+        if gs.any():
+            for typ in ("all", "motion", "defocus", "mixed"):
+                tsel = B & np.isfinite(grades) & ((types == typ) if typ != "all" else True)
+                if not tsel.any():
+                    continue
+                amounts = sorted(set(grades[tsel].tolist()))
+                lim = detection_limit(h[gs], {a: h[tsel & (grades == a)] for a in amounts})
+                row["detection_limit_px" if typ == "all" else f"detection_limit_{typ}_px"] = lim["limit_px"]
+                if typ == "all":
+                    row["detection_threshold"] = sign * lim["threshold"]
+                for a, frac in lim["detected"].items():
+                    out["by_amount"].append({"metric": m, "blur_type": typ, "amount_px": a,
+                                             "blurry": int((tsel & (grades == a)).sum()), "detected": frac,
+                                             "auc": roc_auc(h[gs], h[tsel & (grades == a)]),
+                                             "pair_accuracy": pair_accuracy.get(m, {}).get((typ, a), math.nan)})
+        # robustness: clean-calibrated threshold, sharp images of the other conditions
+        clean = (conds == "clean") & is_graded
+        if (clean & S).any() and (clean & B).any():
+            degraded = {c: h[S & is_graded & (conds == c)] for c in sorted(set(conds[is_graded].tolist()))
+                        if c not in ("", "clean")}
+            rb = false_blurry_rates(h[clean & S], h[clean & B], degraded)
+            for c, rate in rb["false_blurry"].items():
+                row[f"false_blurry_{c}"] = rate
+                out["robustness"].append({"metric": m, "condition": c, "threshold": sign * rb["threshold"],
+                                          "sharp": int((S & is_graded & (conds == c)).sum()), "false_blurry": rate})
+        out["summary"].append(row)
+    return out
+
+
+SUMMARY_COLUMNS = ["metric", "images_sharp", "images_blurry", "images_undefined", "auc", "max_balanced_accuracy",
+                   "threshold", "tpr", "tnr", "loso_worst", "loso_worst_source", "detection_limit_px",
+                   "detection_limit_motion_px", "detection_limit_defocus_px", "detection_limit_mixed_px",
+                   "detection_threshold", "false_blurry_clean", "false_blurry_noise", "false_blurry_jpeg",
+                   "false_blurry_noise+jpeg", "ms_320x240", "ms_640x480"]
+
+
+def write_detector_study(out: Path, study: dict[str, Any], timing: list[dict[str, Any]], order: list[str]) -> None:
+    """``detection.csv`` / ``.md`` (one row per metric, in ``order``), ``by_source.csv``, ``by_amount.csv``,
+    ``transfer.csv``, ``robustness.csv``, ``timing.csv`` and the plots ``roc_by_source.png``,
+    ``accuracy_vs_amount.png``, ``transfer.png``."""
+    rows = {r["metric"]: dict(r) for r in study["summary"]}
+    for t in timing:
+        if t["metric"] in rows:
+            rows[t["metric"]][f"ms_{t['width']}x{t['height']}"] = t["ms"]
+    summary = [rows[m] for m in order if m in rows]
+    _write_csv(out / "detection.csv", summary, SUMMARY_COLUMNS)
+    _write_csv(out / "by_source.csv", study["by_source"], ["metric", "source", "sharp", "blurry", "auc",
+                                                            "max_balanced_accuracy", "tpr_at_pooled",
+                                                            "tnr_at_pooled", "balanced_accuracy_at_pooled"])
+    _write_csv(out / "by_amount.csv", study["by_amount"], ["metric", "blur_type", "amount_px", "blurry", "detected",
+                                                            "auc", "pair_accuracy"])
+    _write_csv(out / "transfer.csv", study["transfer"], ["metric", "calibrated_on", "tested_on", "threshold", "tpr",
+                                                          "tnr", "balanced_accuracy", "sharp", "blurry"])
+    _write_csv(out / "robustness.csv", study["robustness"], ["metric", "condition", "threshold", "sharp",
+                                                              "false_blurry"])
+    _write_csv(out / "timing.csv", timing, ["metric", "width", "height", "ms", "calls"])
+    write_text_atomic(out / "detection.md", detection_markdown(summary, study, order))
+    _study_plots(out, study, order)
+
+
+def detection_markdown(summary: list[dict[str, Any]], study: dict[str, Any], order: list[str]) -> str:
+    def f(v, d=3):
+        return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else (
+            f"{v:.{d}f}" if isinstance(v, float) else str(v))
+
+    lines = ["# What a detector user needs", "",
+             "Unpaired: every image is a sample (sharp = positive); AUC = P(sharp scores sharper than blurry) "
+             "(Mann–Whitney), max BA = the best balanced accuracy of one threshold over the pooled images. "
+             "LOSO worst: the lowest balanced accuracy (one-class sources: that class's rate) on a source held out "
+             f"while the threshold is calibrated on all the others (sources of ≥ {LOSO_MIN_IMAGES} images). "
+             "Detection limit: the smallest graded blur amount (px) from which on ≥ 90 % of blurred images are "
+             "called blurry at the threshold that keeps 90 % of the graded sharp images sharp. False blurry: sharp "
+             "images called blurry at the threshold calibrated on clean pairs. Time: median per frame, milliseconds.", "",
+             "| metric | AUC | max BA | LOSO worst (source) | limit px (motion / defocus / mixed) | false blurry "
+             "clean / noise / jpeg / noise+jpeg | ms 320×240 | ms 640×480 |",
+             "|---|---:|---:|---|---|---|---:|---:|"]
+    for r in summary:
+        lines.append(
+            f"| {r['metric']} | {f(r.get('auc'))} | {f(r.get('max_balanced_accuracy'))} | "
+            f"{f(r.get('loso_worst'))} ({r.get('loso_worst_source', '—')}) | {f(r.get('detection_limit_px'), 1)} "
+            f"({f(r.get('detection_limit_motion_px'), 1)} / {f(r.get('detection_limit_defocus_px'), 1)} / "
+            f"{f(r.get('detection_limit_mixed_px'), 1)}) | {f(r.get('false_blurry_clean'), 2)} / "
+            f"{f(r.get('false_blurry_noise'), 2)} / {f(r.get('false_blurry_jpeg'), 2)} / "
+            f"{f(r.get('false_blurry_noise+jpeg'), 2)} | {f(r.get('ms_320x240'), 1)} | {f(r.get('ms_640x480'), 1)} |")
+    best = next((m for m in order if any(t["metric"] == m for t in study["transfer"])), None)
+    if best is not None:
+        lines += ["", f"## Threshold transfer of {best} (balanced accuracy; one-class sources: TPR or TNR)", "",
+                  "| calibrated on | tested on | sharp | blurry | TPR | TNR | balanced accuracy |",
+                  "|---|---|---:|---:|---:|---:|---:|"]
+        for t in study["transfer"]:
+            if t["metric"] == best:
+                lines.append(f"| {t['calibrated_on']} | {t['tested_on']} | {t['sharp']} | {t['blurry']} | "
+                             f"{f(t['tpr'])} | {f(t['tnr'])} | {f(t['balanced_accuracy'])} |")
+    lines += ["", "Tables: detection.csv, by_source.csv, by_amount.csv, transfer.csv, robustness.csv, timing.csv; "
+                  "plots: roc_by_source.png, accuracy_vs_amount.png, transfer.png."]
+    return "\n".join(lines) + "\n"
+
+
+def _study_plots(out: Path, study: dict[str, Any], order: list[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    top = [m for m in order if study["roc"].get(m)][:TOP_PLOTTED]
+    if top:
+        fig, axes = plt.subplots(1, len(top), figsize=(3.3 * len(top), 3.3), dpi=110, squeeze=False)
+        for ax, m in zip(axes[0], top):
+            for src, (fpr, tpr) in sorted(study["roc"][m].items()):
+                auc = next((r["auc"] for r in study["by_source"] if r["metric"] == m and r["source"] == src), math.nan)
+                ax.plot(fpr, tpr, lw=1.2, label=f"{src} ({auc:.2f})")
+            ax.plot([0, 1], [0, 1], color="0.7", ls=":")
+            ax.set_title(m, fontsize=9)
+            ax.set_xlabel("blurry called sharp", fontsize=8)
+            ax.set_ylabel("sharp called sharp", fontsize=8)
+            ax.legend(fontsize=6, loc="lower right", title="source (AUC)", title_fontsize=6)
+        fig.tight_layout()
+        _save(fig, out / "roc_by_source.png")
+        plt.close(fig)
+    amt = [r for r in study["by_amount"] if r["blur_type"] == "all"]
+    top = [m for m in order if any(r["metric"] == m for r in amt)][:TOP_PLOTTED + 2]
+    if top:
+        fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), dpi=110)
+        for m in top:
+            rr = sorted((r for r in amt if r["metric"] == m), key=lambda r: r["amount_px"])
+            x = [r["amount_px"] for r in rr]
+            axes[0].plot(x, [r["detected"] for r in rr], "o-", ms=3, label=m)
+            axes[1].plot(x, [r["pair_accuracy"] for r in rr], "o-", ms=3, label=m)
+        axes[0].axhline(0.9, color="0.5", ls="--", lw=0.8)
+        axes[0].set_ylabel("blurred called blurry\n(threshold keeping 90 % of sharp)", fontsize=8)
+        axes[1].set_ylabel("pair accuracy (%)", fontsize=8)
+        for ax in axes:
+            ax.set_xscale("log", base=2)
+            ax.set_xlabel("graded blur amount (px)", fontsize=8)
+        axes[0].legend(fontsize=7)
+        fig.tight_layout()
+        _save(fig, out / "accuracy_vs_amount.png")
+        plt.close(fig)
+    best = next((m for m in order if any(t["metric"] == m for t in study["transfer"])), None)
+    if best is not None:  # rows: one calibration source each, then all the others (leave one out); diagonal: within
+        tr = [t for t in study["transfer"] if t["metric"] == best]
+        loo = "all others (leave one out)"
+        cal = sorted({t["calibrated_on"] for t in tr if not t["calibrated_on"].startswith("all but ")}) + [loo]
+        tst = sorted({t["tested_on"] for t in tr})
+        grid = np.full((len(cal), len(tst)), np.nan)
+        for t in tr:
+            v = t["balanced_accuracy"] if np.isfinite(t["balanced_accuracy"]) else (
+                t["tpr"] if t["blurry"] == 0 else t["tnr"])
+            row = loo if t["calibrated_on"].startswith("all but ") else t["calibrated_on"]
+            grid[cal.index(row), tst.index(t["tested_on"])] = v
+        for r in study["by_source"]:
+            if r["metric"] == best and r["source"] in cal and r["source"] in tst and "max_balanced_accuracy" in r:
+                grid[cal.index(r["source"]), tst.index(r["source"])] = r["max_balanced_accuracy"]
+        fig, ax = plt.subplots(figsize=(0.8 * len(tst) + 3.5, 0.4 * len(cal) + 2.6), dpi=110)
+        im = ax.imshow(grid, vmin=0, vmax=1, cmap="RdYlGn", aspect="auto")
+        for (a, b), v in np.ndenumerate(grid):
+            if np.isfinite(v):
+                ax.text(b, a, f"{v:.2f}", ha="center", va="center", fontsize=7)
+        ax.set_xticks(range(len(tst)), tst, rotation=35, ha="right", fontsize=7)
+        ax.set_yticks(range(len(cal)), cal, fontsize=7)
+        ax.set_xlabel("tested on", fontsize=8)
+        ax.set_ylabel("threshold calibrated on", fontsize=8)
+        ax.set_title(f"{best}: balanced accuracy (one-class sources: their rate; diagonal: within the source)",
+                     fontsize=8)
+        fig.colorbar(im, ax=ax, fraction=0.04)
+        fig.tight_layout()
+        _save(fig, out / "transfer.png")
+        plt.close(fig)

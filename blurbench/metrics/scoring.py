@@ -4,6 +4,10 @@ Each image is scored by every requested metric; a metric that fails on an image 
 (``MetricUndefined``, ``MetricUnavailable`` or any exception) in the ``errors`` column and never stops the
 batch. Results are cached by (SHA-256 of the file bytes, metric, blurbench version) in a SQLite file under
 the user cache (``~/.cache/blurbench/scores.sqlite``), so re-running on the same files is instant.
+
+The images are scored on any executor (:mod:`blurbench.executor`: ``local``, ``processes``, ``dask``); the scores
+come back to the calling process, which alone writes the cache. The cache is in SQLite's WAL mode with a busy
+timeout, so several ``blurbench score`` processes may share one cache file at once.
 """
 
 from __future__ import annotations
@@ -12,14 +16,12 @@ import hashlib
 import json
 import logging
 import sqlite3
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, Iterable
 
 from .. import __version__
 from ..errors import ConfigError, DataMissingError
 from ..io import IMAGE_EXTENSIONS, list_images, read_rgb
-from ..progress import progress_counter
 
 log = logging.getLogger(__name__)
 
@@ -37,17 +39,27 @@ def offline_panel() -> list[str]:
     return [s.name for s in list_metrics() if s.family != "deep" and s.available()[0]]
 
 
+CACHE_BUSY_TIMEOUT_S = 60.0
+"""How long a cache write waits for another process's write to finish, seconds."""
+
+
 class ScoreCache:
-    """(file hash, metric, version) -> score or error, in SQLite. Written by the main process only."""
+    """(file hash, metric, version) -> score or error, in SQLite. Written by the process that calls
+    :func:`score_files` (the scores of every executor come back to it); WAL journal and a busy timeout, so several
+    processes may read and write one cache file at once."""
 
     def __init__(self, path: Path | None):
         self.path = path
         self.db = None
         if path is not None:
+            path = Path(path)
             path.parent.mkdir(parents=True, exist_ok=True)
-            self.db = sqlite3.connect(str(path))
+            self.db = sqlite3.connect(str(path), timeout=CACHE_BUSY_TIMEOUT_S)
+            self.db.execute(f"PRAGMA busy_timeout = {int(CACHE_BUSY_TIMEOUT_S * 1000)}")
+            self.db.execute("PRAGMA journal_mode = WAL")
             self.db.execute("CREATE TABLE IF NOT EXISTS scores (hash TEXT, metric TEXT, version TEXT, value REAL, "
                             "error TEXT, PRIMARY KEY (hash, metric, version))")
+            self.db.commit()
 
     def get(self, h: str, metric: str) -> tuple[float | None, str | None] | None:
         if self.db is None:
@@ -59,9 +71,14 @@ class ScoreCache:
     def put_many(self, rows: Iterable[tuple[str, str, float | None, str | None]]) -> None:
         if self.db is None:
             return
-        self.db.executemany("INSERT OR REPLACE INTO scores VALUES (?, ?, ?, ?, ?)",
-                            [(h, m, __version__, v, e) for h, m, v, e in rows])
-        self.db.commit()
+        with self.db:  # one transaction; waits up to the busy timeout for another writer
+            self.db.executemany("INSERT OR REPLACE INTO scores VALUES (?, ?, ?, ?, ?)",
+                                [(h, m, __version__, v, e) for h, m, v, e in rows])
+
+    def close(self) -> None:
+        if self.db is not None:
+            self.db.close()
+            self.db = None
 
 
 def file_hash(path: Path) -> str:
@@ -108,8 +125,15 @@ def collect_images(inputs: list[str | Path]) -> list[Path]:
 
 
 def score_files(files: list[Path], metrics: list[str] | None = None, workers: int = 1, cache: Path | None = None,
-                progress: bool = True) -> list[dict[str, Any]]:
-    """Rows ``{"image": path, <metric>: value | None, ..., "errors": {metric: reason}}`` in input order."""
+                progress: bool = True, executor: str | Any | None = None, scheduler: str | None = None
+                ) -> list[dict[str, Any]]:
+    """Rows ``{"image": path, <metric>: value | None, ..., "errors": {metric: reason}}`` in input order.
+
+    ``executor``: ``local``, ``processes``, ``dask`` or an open :class:`blurbench.executor.Executor` (default:
+    ``processes`` for ``workers`` > 1, else ``local``); ``scheduler``: a dask scheduler address. The values do
+    not depend on the executor (each image is scored by the same code in one process). A metric registered at run
+    time (``register_metric`` in a script) exists in worker processes only when its module is imported there."""
+    from ..executor import TaskFailure, run_tasks
     from .registry import resolve
 
     metrics = [resolve(m).name for m in (metrics or offline_panel())]
@@ -124,26 +148,19 @@ def score_files(files: list[Path], metrics: list[str] | None = None, workers: in
                 todo.setdefault(k, []).append(m)
             else:
                 results[k][m] = hit
-    bar = progress_counter(len(todo), desc="score", unit="image", enabled=progress and bool(todo))
+    if len(todo) <= 1 and executor is None and not scheduler:
+        executor = "local"  # one image: not worth starting workers
     try:
-        if workers > 1 and len(todo) > 1:
-            import multiprocessing
-
-            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as ex:
-                futs = {ex.submit(score_one, str(files[k]), ms): k for k, ms in todo.items()}
-                for fut in as_completed(futs):
-                    k = futs[fut]
-                    results[k].update(fut.result())
-                    store.put_many((hashes[k], m, v, e) for m, (v, e) in fut.result().items())
-                    bar.update(1)
-        else:
-            for k, ms in todo.items():
-                r = score_one(str(files[k]), ms)
-                results[k].update(r)
-                store.put_many((hashes[k], m, v, e) for m, (v, e) in r.items())
-                bar.update(1)
+        tasks = {k: (str(files[k]), ms) for k, ms in todo.items()}
+        for k, r in run_tasks(score_one, tasks, executor=executor, workers=workers, scheduler=scheduler,
+                              progress=progress, desc="score", unit="image"):
+            if isinstance(r, TaskFailure):  # the worker itself failed: every metric of the image, not cached
+                results[k].update({m: (None, f"{r.type}: {r.message}") for m in todo[k]})
+                continue
+            results[k].update(r)
+            store.put_many((hashes[k], m, v, e) for m, (v, e) in r.items())
     finally:
-        bar.close()
+        store.close()
     rows = []
     for f, r in zip(files, results):
         row: dict[str, Any] = {"image": str(f)}

@@ -116,3 +116,154 @@ def rank(scores: dict[str, tuple[np.ndarray, np.ndarray]], n_boot: int = 1000, s
                      **{f"{k}_ci_high": v[1] for k, v in ci.items()}})
     rows.sort(key=lambda r: (-(r["consistency"] if np.isfinite(r["consistency"]) else -1e300), r["metric"]))
     return rows
+
+
+# ----------------------------------------------------------------------------------------------------------
+# what a detector user needs (issue 13): unpaired separation, threshold transfer, detection limit, robustness.
+# Scores are polarity-normalised (higher = sharper); the sharp images are the positives, a threshold ``c`` calls an
+# image sharp when its score is above ``c`` (the rule of :func:`calibrate_threshold`).
+
+DETECTION_RATE = 0.9
+"""The detection limit's operating point: the threshold keeps this fraction of the sharp images sharp, and an amount
+counts as detected once this fraction of its blurred images is called blurry."""
+
+
+def roc_auc(sharp: np.ndarray, blur: np.ndarray) -> float:
+    """Area under the ROC curve of ``sharp [P]`` (positives) against ``blur [N]``: the Mann–Whitney probability
+    ``P(s > b) + ½ P(s = b)`` over all (sharp, blurry) pairs, computed from average ranks
+    ``(R_sharp − P(P+1)/2) / (P·N)``; NaN when a class is empty."""
+    s = np.asarray(sharp, dtype=np.float64)
+    b = np.asarray(blur, dtype=np.float64)
+    if not len(s) or not len(b):
+        return math.nan
+    allv = np.concatenate([s, b])
+    order = np.argsort(allv, kind="mergesort")
+    sorted_v = allv[order]
+    ranks = np.empty(len(allv))
+    # average rank (1-based) of each run of equal values
+    starts = np.flatnonzero(np.r_[True, sorted_v[1:] != sorted_v[:-1]])
+    ends = np.r_[starts[1:], len(allv)]
+    avg = (starts + ends + 1) / 2.0
+    ranks[order] = np.repeat(avg, ends - starts)
+    r_s = ranks[: len(s)].sum()
+    return float((r_s - len(s) * (len(s) + 1) / 2.0) / (len(s) * len(b)))
+
+
+@dataclass
+class OperatingPoints:
+    """Every distinct threshold of a score set: ``cuts [K]`` ascending (below the lowest score, midpoints between
+    distinct scores, above the highest), ``tpr [K]`` (sharp called sharp: score > cut) and ``tnr [K]`` (blurry
+    called blurry: score ≤ cut)."""
+
+    cuts: np.ndarray
+    tpr: np.ndarray
+    tnr: np.ndarray
+
+    @property
+    def balanced_accuracy(self) -> np.ndarray:
+        return (self.tpr + self.tnr) / 2.0
+
+
+def operating_points(sharp: np.ndarray, blur: np.ndarray) -> OperatingPoints:
+    """:class:`OperatingPoints` of polarity-normalised scores in O(n log n) (sorted counts)."""
+    s = np.sort(np.asarray(sharp, dtype=np.float64))
+    b = np.sort(np.asarray(blur, dtype=np.float64))
+    vals = np.unique(np.concatenate([s, b]))
+    if not len(vals):
+        raise ValueError("operating_points needs at least one score")
+    cuts = np.concatenate([[vals[0] - 1.0], (vals[:-1] + vals[1:]) / 2.0, [vals[-1] + 1.0]]) if len(vals) > 1 \
+        else np.array([vals[0] - 1.0, vals[0] + 1.0])
+    tpr = (len(s) - np.searchsorted(s, cuts, side="right")) / len(s) if len(s) else np.full(len(cuts), math.nan)
+    tnr = np.searchsorted(b, cuts, side="right") / len(b) if len(b) else np.full(len(cuts), math.nan)
+    return OperatingPoints(cuts, tpr, tnr)
+
+
+def rates_at(sharp: np.ndarray, blur: np.ndarray, cut: float) -> dict[str, float]:
+    """TPR, TNR and balanced accuracy of threshold ``cut`` (NaN for an empty class; balanced accuracy then NaN)."""
+    s = np.asarray(sharp, dtype=np.float64)
+    b = np.asarray(blur, dtype=np.float64)
+    tpr = float(np.mean(s > cut)) if len(s) else math.nan
+    tnr = float(np.mean(b <= cut)) if len(b) else math.nan
+    return {"tpr": tpr, "tnr": tnr, "balanced_accuracy": (tpr + tnr) / 2.0, "sharp": len(s), "blurry": len(b)}
+
+
+def max_balanced_accuracy(sharp: np.ndarray, blur: np.ndarray) -> dict[str, float]:
+    """The threshold with the highest balanced accuracy ``(TPR + TNR)/2`` (the lowest such cut on ties, as
+    :func:`calibrate_threshold`), its rates and the AUC. Needs both classes."""
+    if not len(sharp) or not len(blur):
+        raise ValueError("max_balanced_accuracy needs sharp and blurry scores")
+    op = operating_points(sharp, blur)
+    k = int(np.argmax(op.balanced_accuracy))
+    return {"threshold": float(op.cuts[k]), "balanced_accuracy": float(op.balanced_accuracy[k]),
+            "tpr": float(op.tpr[k]), "tnr": float(op.tnr[k]), "auc": roc_auc(sharp, blur)}
+
+
+def threshold_keeping_sharp(sharp: np.ndarray, rate: float = DETECTION_RATE) -> float:
+    """The highest threshold that still calls at least ``rate`` of ``sharp`` sharp (score > cut): the strictest
+    blur detector at that true-negative rate for sharp frames."""
+    s = np.sort(np.asarray(sharp, dtype=np.float64))
+    if not len(s):
+        raise ValueError("threshold_keeping_sharp needs sharp scores")
+    op = operating_points(s, np.zeros(0))
+    ok = op.tpr >= rate - 1e-12
+    return float(op.cuts[np.flatnonzero(ok)[-1]])
+
+
+def detection_limit(sharp: np.ndarray, blur_by_amount: dict[float, np.ndarray], rate: float = DETECTION_RATE
+                    ) -> dict[str, Any]:
+    """The detection limit of a metric: at the threshold that keeps ``rate`` of the sharp images sharp
+    (:func:`threshold_keeping_sharp`), the smallest blur amount from which on (that amount and every larger one)
+    at least ``rate`` of the blurred images are called blurry. Returns ``{"limit_px": amount | NaN (never
+    reached), "threshold", "detected": {amount: fraction called blurry}}``."""
+    cut = threshold_keeping_sharp(sharp, rate)
+    detected = {float(a): float(np.mean(np.asarray(v, dtype=np.float64) <= cut))
+                for a, v in sorted(blur_by_amount.items()) if len(v)}
+    limit = math.nan
+    for a in sorted(detected, reverse=True):
+        if detected[a] >= rate - 1e-12:
+            limit = a
+        else:
+            break
+    return {"limit_px": limit, "threshold": cut, "detected": detected}
+
+
+def threshold_transfer(by_source: dict[str, tuple[np.ndarray, np.ndarray]]) -> list[dict[str, Any]]:
+    """Threshold transfer between sources (``by_source[name] = (sharp, blur)``, polarity-normalised).
+
+    Rows ``{"calibrated_on", "tested_on", "threshold", "tpr", "tnr", "balanced_accuracy", "sharp", "blurry"}``:
+    for every source with both classes, its max-balanced-accuracy threshold tested on every other source
+    (``calibrated_on`` = the source); and, leave-one-source-out, for every source the threshold calibrated on all
+    the others pooled, tested on it (``calibrated_on`` = ``"all but <name>"``). A test source with one class gives
+    that class's rate (the balanced accuracy is then NaN)."""
+    rows = []
+    names = sorted(by_source)
+    for c in names:
+        s, b = by_source[c]
+        if not len(s) or not len(b):
+            continue
+        th = max_balanced_accuracy(s, b)["threshold"]
+        for t in names:
+            if t != c:
+                rows.append({"calibrated_on": c, "tested_on": t, "threshold": th, **rates_at(*by_source[t], th)})
+    for t in names:
+        rest = [n for n in names if n != t]
+        s = np.concatenate([by_source[n][0] for n in rest]) if rest else np.zeros(0)
+        b = np.concatenate([by_source[n][1] for n in rest]) if rest else np.zeros(0)
+        if not len(s) or not len(b):
+            continue
+        th = max_balanced_accuracy(s, b)["threshold"]
+        rows.append({"calibrated_on": f"all but {t}", "tested_on": t, "threshold": th, **rates_at(*by_source[t], th)})
+    return rows
+
+
+def false_blurry_rates(clean_sharp: np.ndarray, clean_blur: np.ndarray,
+                       degraded_sharp: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Robustness: the threshold calibrated on clean images (max balanced accuracy) and, for each condition in
+    ``degraded_sharp`` (e.g. noise, jpeg), the fraction of those sharp images it calls blurry (``clean``: the same
+    on the clean sharp images)."""
+    th = max_balanced_accuracy(clean_sharp, clean_blur)["threshold"]
+    rates = {"clean": float(np.mean(np.asarray(clean_sharp) <= th))}
+    for k, v in degraded_sharp.items():
+        if len(v):
+            rates[k] = float(np.mean(np.asarray(v, dtype=np.float64) <= th))
+    return {"threshold": th, "false_blurry": rates}

@@ -276,6 +276,10 @@ class MapSnapshot:
     n_gaussians: int
     render_args: tuple[torch.Tensor, ...] | None
     """A clone of the map's tensors (``refine_with_map`` only)."""
+    loops: tuple[dict[str, Any], ...] = ()
+    """The loops closed so far (for a viewer)."""
+    map_preview: tuple[np.ndarray, np.ndarray, int] | None = None
+    """A viewer's subsample of the map (:func:`blurbench.slam.viewer.map_preview`; only with ``preview_points``)."""
 
 
 @dataclass
@@ -309,6 +313,8 @@ class BackendWorker:
         self._error: BaseException | None = None
         self._submitted = 0
         self._done = 0
+        self.preview_points = 0
+        """A viewer's cap on the map subsample each snapshot carries (0: none)."""
         self.reset_from_backend()
 
     # ------------------------------------------------------------------------------------------ both threads
@@ -331,8 +337,14 @@ class BackendWorker:
         args = None
         if self.backend.cfg.refine_with_map and len(b.gmap):
             args = tuple(t.detach().clone() for t in b.gmap.render_args())
+        preview = None
+        if self.preview_points:
+            from .viewer import map_preview
+
+            preview = map_preview(b.gmap.means, b.gmap.colors, self.preview_points)
         self._version += 1
-        return MapSnapshot(self._version, tuple(kf.T_wc.copy() for kf in b.keyframes), len(b.gmap), args)
+        return MapSnapshot(self._version, tuple(kf.T_wc.copy() for kf in b.keyframes), len(b.gmap), args,
+                           tuple(b.loops), preview)
 
     # ------------------------------------------------------------------------------------------ the front end
     def start(self) -> None:
@@ -389,6 +401,21 @@ class BackendWorker:
 
     def map_size(self) -> int:
         return self._snap.n_gaussians
+
+    @property
+    def mapped_keyframes(self) -> int:
+        """Keyframes the back end had inserted as of this frame's snapshot."""
+        return len(self._snap.poses)
+
+    @property
+    def loops(self) -> tuple[dict[str, Any], ...]:
+        """The loops closed as of this frame's snapshot."""
+        return self._snap.loops
+
+    @property
+    def map_preview(self) -> tuple[np.ndarray, np.ndarray, int] | None:
+        """This frame's snapshot's map subsample (``preview_points``), or None."""
+        return self._snap.map_preview
 
     def render(self, T_wc: np.ndarray):
         """The snapshot's map at ``T_wc``."""

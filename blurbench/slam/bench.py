@@ -47,8 +47,9 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-FIGURES = ("ate_rmse_m", "ate_sim3_rmse_m", "sim3_scale", "ate_kf_rmse_m", "heldout_psnr_db", "heldout_psnr_raw_db", "heldout_ssim", "kf_psnr_db",
-           "fps", "fps_processing", "loops", "keyframes", "peak_rss_mb")
+FIGURES = ("ate_rmse_m", "ate_sim3_rmse_m", "sim3_scale", "ate_kf_rmse_m", "heldout_psnr_db", "heldout_psnr_raw_db",
+           "heldout_ssim", "heldout_st_lpips", "kf_psnr_db", "fps", "fps_processing", "loops", "keyframes",
+           "peak_rss_mb")
 
 
 @dataclass(frozen=True)
@@ -214,7 +215,7 @@ def _run_ours(seq_path: str, out: str, options: dict[str, Any]) -> dict[str, Any
             "ate_kf_rmse_m": (m.get("keyframes") or {}).get("ate_rmse_m"),
             "kf_psnr_db": m.get("psnr_db"), "heldout_psnr_db": held.get("psnr_db"),
             "heldout_psnr_raw_db": held.get("psnr_raw_db"), "heldout_ssim": held.get("ssim"),
-            "heldout_count": held.get("count"), "fps": round(res.frames / wall, 4), "fps_processing": rt.get("fps"),
+            "heldout_st_lpips": held.get("st_lpips"), "heldout_count": held.get("count"), "fps": round(res.frames / wall, 4), "fps_processing": rt.get("fps"),
             "classes": rt.get("classes"), "stage_s": rt.get("stage_s"), "threads": rt.get("threads")}
 
 
@@ -481,11 +482,12 @@ def format_table(payload: dict[str, Any]) -> str:
     ate = payload.get("ate", "ate_rmse_m")
     head = "ATE Sim3 (cm)" if ate == "ate_sim3_rmse_m" else "ATE (cm)"
     lines = [f"{payload['suite']} ({payload['data_kind']}, {payload['seeds']} seeds): {payload['description']}",
-             f"{'row':<24}{head:>18}{'held-out PSNR':>18}{'raw PSNR':>16}{'frames/s':>14}  classes"]
+             f"{'row':<24}{head:>18}{'held-out PSNR':>18}{'raw PSNR':>16}{'ST-LPIPS':>16}{'frames/s':>14}  classes"]
     for r in payload["rows"]:
         cl = ", ".join(f"{k} {v}" for k, v in sorted((r.get("classes") or {}).items()))
         lines.append(f"{r['name']:<24}{ms(r.get(ate), 100, 3):>18}{ms(r.get('heldout_psnr_db')):>18}"
-                     f"{ms(r.get('heldout_psnr_raw_db')):>16}{ms(r.get('fps')):>14}  {cl}")
+                     f"{ms(r.get('heldout_psnr_raw_db')):>16}{ms(r.get('heldout_st_lpips'), 1.0, 4):>16}"
+                     f"{ms(r.get('fps')):>14}  {cl}")
     for name, c in payload["targets"].items():
         lines.append(f"target: {name}: " + ("n/a" if c is None else ("ok" if c["ok"] else "MISSED")))
     return "\n".join(lines)

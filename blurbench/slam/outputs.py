@@ -240,7 +240,9 @@ def score_heldout(renders: Path, gt: Path) -> dict[str, Any]:
     fit = evaluate_folders(renders, gt, exposure_compensation=True)
     raw = evaluate_folders(renders, gt, exposure_compensation=False)
     return {"count": fit["count"], "psnr_db": fit["mean"].get("psnr_db"), "ssim": fit["mean"].get("ssim"),
-            "lpips": fit["mean"].get("lpips"), "psnr_raw_db": raw["mean"].get("psnr_db"),
+            "lpips": fit["mean"].get("lpips"), "st_lpips": fit["mean"].get("st_lpips"),
+            "st_lpips_note": fit.get("st_lpips_note"), "psnr_raw_db": raw["mean"].get("psnr_db"),
             "ssim_raw": raw["mean"].get("ssim"),
-            "per_image": [{"name": r.get("name"), "psnr_db": r.get("psnr_db"), "psnr_raw_db": q.get("psnr_db")}
+            "per_image": [{"name": r.get("name"), "psnr_db": r.get("psnr_db"), "psnr_raw_db": q.get("psnr_db"),
+                           "st_lpips": r.get("st_lpips")}
                           for r, q in zip(fit["rows"], raw["rows"])]}

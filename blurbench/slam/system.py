@@ -56,6 +56,7 @@ from .outputs import RunOutputs, trajectory
 from .prior import MotionPrior
 from .records import FrameRecord, Stopwatch
 from .tracker import Tracker, photometric_rms
+from .viewer import SlamViewer, ViewerHook
 
 log = logging.getLogger(__name__)
 
@@ -120,7 +121,8 @@ def build_router(cfg: SlamConfig):
 class SlamSystem:
     """``SlamSystem(seq, cfg, out_dir).run(resume=...)``; see the module docstring."""
 
-    def __init__(self, seq, cfg: SlamConfig, out_dir: str | Path, progress: bool = True):
+    def __init__(self, seq, cfg: SlamConfig, out_dir: str | Path, progress: bool = True,
+                 viewer: SlamViewer | None = None):
         self.seq = seq
         self.cfg = cfg
         self.out = Path(out_dir)
@@ -169,6 +171,10 @@ class SlamSystem:
         self.records: list[FrameRecord] = []
         self.next = 0
         self.wall_s = 0.0
+        self.last_frame = None
+        """The :class:`~blurbench.slam.frames.SlamFrame` of the last processed frame (what a viewer shows)."""
+        self.view = ViewerHook(viewer, self)
+        """Calls the viewer (``viewer``; None: none) at the end of each frame and of the run."""
 
     # ------------------------------------------------------------------------------------------ views
     @property
@@ -228,7 +234,7 @@ class SlamSystem:
         t0 = time.perf_counter()
         stage: dict[str, float] = {}
         frame = self.seq[self.indices[k]]
-        fr = self.loader.load(frame, self.indices[k])
+        fr = self.last_frame = self.loader.load(frame, self.indices[k])
         if self.worker is not None:
             self.worker.check()
             self.worker.begin_frame()  # one snapshot of the back end for the whole frame
@@ -346,6 +352,8 @@ class SlamSystem:
         main_threads = torch.get_num_threads()
         if w is not None:
             w.reset_from_backend()
+        self.view.start()  # before the worker starts: an error here leaves no thread behind
+        if w is not None:
             if self.cfg.parallel_threads:
                 torch.set_num_threads(int(self.cfg.parallel_threads))  # the front end's (this thread's) share
             w.start()
@@ -358,6 +366,7 @@ class SlamSystem:
                     rec = self.step(self.next)
                     self.records.append(rec)
                     self.next += 1
+                    self.view.frame(rec)
                     bar.update(1)
                     bar.set_postfix_str(f"{rec.frame_class[:5]} kf={self.num_keyframes} "
                                         f"g={len(self.gmap) if w is None else w.map_size()}", refresh=False)
@@ -396,8 +405,10 @@ class SlamSystem:
         if not interrupted and ckpt.is_file():
             ckpt.unlink()
         fps = len(self.records) / max(self.wall_s, 1e-9)
-        return SlamResult(self.out, len(self.records), len(self.keyframes), len(self.gmap), len(self.loops), fps,
-                          metrics, interrupted)
+        result = SlamResult(self.out, len(self.records), len(self.keyframes), len(self.gmap), len(self.loops), fps,
+                            metrics, interrupted)
+        self.view.end(result)
+        return result
 
     def _drain_interrupted(self, w: BackendWorker) -> None:
         """Ctrl-C in parallel mode: map the queued keyframes so the checkpoint and the results are whole; a second
@@ -414,9 +425,15 @@ class SlamSystem:
         w.close()
 
 
-def run_slam(seq, cfg: SlamConfig, out_dir: str | Path, resume: bool = False, progress: bool = True) -> SlamResult:
-    """Run the SLAM system on ``seq`` (a :class:`blurbench.datasets.Sequence`) and write ``out_dir``."""
+def run_slam(seq, cfg: SlamConfig, out_dir: str | Path, resume: bool = False, progress: bool = True,
+             viewer: SlamViewer | None = None) -> SlamResult:
+    """Run the SLAM system on ``seq`` (a :class:`blurbench.datasets.Sequence`) and write ``out_dir``; ``viewer``
+    (:func:`blurbench.slam.viewer.create_viewer`) watches it (None: no viewer; the outputs are the same)."""
     from ..native import describe
 
     log.info("%s", describe())
-    return SlamSystem(seq, cfg, out_dir, progress=progress).run(resume=resume)
+    system = SlamSystem(seq, cfg, out_dir, progress=progress, viewer=viewer)
+    try:
+        return system.run(resume=resume)
+    finally:
+        system.view.close()  # after an error too (a finished run has closed it already)

@@ -11,6 +11,12 @@ def _f(default, help: str):
     return field(default=default, metadata={"help": help})
 
 
+PAIR_CONDITIONS = ("clean", "noise", "jpeg", "noise+jpeg")
+"""Sensor conditions of a graded pair (``pair_conditions``), applied to its sharp and blurry image alike."""
+PAIR_JPEG_QUALITY = 75
+"""JPEG quality of the ``jpeg`` conditions when ``jpeg_quality`` is unset."""
+
+
 @dataclass
 class SynthConfig:
     subframes: int = _f(9, "latent sharp sub-frames averaged per blurry frame (N ≥ 1; odd N puts one exactly at "
@@ -42,6 +48,19 @@ class SynthConfig:
                             "TUM sequence")
     pair_types: tuple[str, ...] = _f(("motion", "defocus", "mixed"), "pairs: blur types drawn per frame "
                                                                      "(motion, defocus, mixed)")
+    pair_amounts: tuple[float, ...] = _f((), "pairs: graded blur amounts in pixels (e.g. 0.5,1,2,4,8,16); output frame "
+                                            "k of the selection takes the k-th combination of amount x type x "
+                                            "condition in turn: motion = blur-path length (the exposure is scaled "
+                                            "to it), defocus = mean circle-of-confusion radius (the f-number is "
+                                            "solved for it), mixed = half of each; unset: one pair per frame with "
+                                            "the configured exposure and lens")
+    pair_conditions: tuple[str, ...] = _f((), "pairs: sensor conditions applied to BOTH images of a pair (clean, "
+                                              "noise, jpeg, noise+jpeg; noise uses --noise-gain/--noise-read, jpeg "
+                                              "--jpeg-quality or 75), cycled with the amounts; unset: --noise and "
+                                              "--jpeg-quality apply to the blurry image only")
+    pair_max_exposure: float = _f(16.0, "graded motion pairs: the longest exposure, in frame intervals, the search "
+                                        "for a blur-path length may use (a slower camera stops short of the amount; "
+                                        "pairs.csv records the length reached)")
     start: int = _f(0, "first input frame to use")
     max_frames: int | None = _f(None, "at most this many output frames (unset: all)")
     stride: int = _f(1, "use every stride-th input frame as an output frame (neighbours still feed the sub-frames)")
@@ -72,6 +91,15 @@ class SynthConfig:
         for t in self.pair_types:
             if t not in ("motion", "defocus", "mixed"):
                 raise ValueError(f"pair type {t!r} is not motion, defocus or mixed")
+        if any(not (a > 0 and a < float("inf")) for a in self.pair_amounts):
+            raise ValueError(f"pair_amounts must be positive pixel amounts, got {self.pair_amounts}")
+        for c in self.pair_conditions:
+            if c not in PAIR_CONDITIONS:
+                raise ValueError(f"pair condition {c!r} is not one of {', '.join(PAIR_CONDITIONS)}")
+        if (self.pair_amounts or self.pair_conditions) and not self.pairs:
+            raise ValueError("pair_amounts and pair_conditions need pairs=True (--pairs)")
+        if self.pair_max_exposure <= 0:
+            raise ValueError("pair_max_exposure must be > 0 (frame intervals)")
         if self.workers < 1:
             raise ValueError("workers must be ≥ 1")
         if self.stride < 1 or self.start < 0:

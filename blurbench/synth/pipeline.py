@@ -29,6 +29,7 @@ import hashlib
 import io as _io
 import json
 import logging
+import math
 import os
 import platform
 import time
@@ -48,8 +49,8 @@ from ..geometry import invert_T, pose_to_tum
 from ..io import write_image, write_json_atomic, write_text_atomic
 from ..motion import exposure_instants, frame_period_s
 from ..progress import progress_bar, progress_counter
-from .config import SynthConfig
-from .defocus import ThinLens, apply_defocus
+from .config import PAIR_JPEG_QUALITY, SynthConfig
+from .defocus import ThinLens, apply_defocus, coc_diameter_px
 from .noise import jpeg_roundtrip, poisson_gaussian
 from .preview import write_preview
 from .sensor import (SensorConfig, apply_depth_sensor, auto_exposure_gains, encode_response, integrate_depth,
@@ -77,6 +78,12 @@ class SynthResult:
                  f"  {m['config']['subframes']} sub-frames, exposure {m['config']['exposure']:.2f} of the frame "
                  f"interval ({m['config']['schedule']}), defocus {'on' if m['config']['defocus'] else 'off'}, "
                  f"noise {'on' if m['config']['noise'] else 'off'}, seed {m['config']['seed']}"]
+        if m["config"].get("pair_amounts"):
+            c = m["config"]
+            conds = ", ".join(c["pair_conditions"]) or "as configured"
+            lines.append(f"  graded: amounts {', '.join(f'{a:g}' for a in c['pair_amounts'])} px, types "
+                         f"{', '.join(c['pair_types'])}, conditions {conds} (exposure and f-number solved per "
+                         "pair)")
         if paths:
             lines.append(f"  blur path length: mean {np.mean(paths):.2f} px, max "
                          f"{max(f['blur_path_max_px'] for f in fr if f.get('blur_path_max_px') is not None):.2f} px")
@@ -142,6 +149,117 @@ def blur_path_lengths(depth_m: np.ndarray, K: np.ndarray, T_mid: np.ndarray, pos
         uv.append(np.stack([K[0, 0] * x + K[0, 2], K[1, 1] * y + K[1, 2]], 0))
     uv = np.stack(uv, 0)  # [M, 2, P]
     return np.linalg.norm(np.diff(uv, axis=0), axis=1).sum(0)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# graded pairs (pair_amounts, pair_conditions)
+
+PATH_SEARCH_TOLERANCE = 0.01
+"""Relative tolerance of the exposure search for a blur-path length (graded motion pairs)."""
+
+
+@dataclass(frozen=True)
+class PairGrade:
+    """What graded output frame gets: ``blur_type`` (None: drawn as without grades), ``amount_px`` (None: the
+    configured exposure and lens) and ``condition`` (None: noise / JPEG on the blurry image only, as configured)."""
+
+    blur_type: str | None
+    amount_px: float | None
+    condition: str | None
+
+
+def pair_grade(cfg: SynthConfig, i: int) -> PairGrade:
+    """The grade of output frame ``i``: frame ``k = (i − start) / stride`` of the selection takes the ``k``-th
+    combination of ``pair_amounts`` × ``pair_types`` × ``pair_conditions`` (amounts varying fastest), so any
+    ``|amounts|·|types|·|conditions|`` consecutive frames cover every combination once."""
+    k = (i - cfg.start) // cfg.stride
+    amounts = cfg.pair_amounts or (None,)
+    types = tuple(cfg.pair_types) if cfg.pair_amounts else (None,)
+    conds = cfg.pair_conditions or (None,)
+    a = amounts[k % len(amounts)]
+    k //= len(amounts)
+    t = types[k % len(types)]
+    k //= len(types)
+    return PairGrade(t, None if a is None else float(a), conds[k % len(conds)])
+
+
+def path_instants(exposure_s: float, dt: float) -> int:
+    """Instants sampling a blur path from the exposure's start to its end: 17, plus 8 per frame interval beyond
+    the first, so long exposures follow the trajectory's curvature."""
+    return 17 + 8 * max(0, int(np.ceil(exposure_s / dt)) - 1) if dt > 0 else 17
+
+
+def motion_path_px(seq: Sequence, depth_m: np.ndarray, K: np.ndarray, T_mid: np.ndarray, t_mid: float,
+                   exposure_s: float, dt: float) -> float:
+    """The **blur-path length** of a frame exposed for ``exposure_s`` around ``t_mid``, in pixels: the mean, over
+    the scene points of the mid-exposure frame (a grid every 8 px where ``depth_m [H, W]`` is valid), of the
+    image-space arc length each point's projection travels during ``[t_mid − E/2, t_mid + E/2]`` along the
+    ground-truth trajectory (:meth:`Sequence.pose_at`, :func:`path_instants` instants from start to end;
+    :func:`blur_path_lengths`). Points behind the camera or depth holes do not count; 0 when none is left."""
+    if exposure_s <= 0:
+        return 0.0
+    poses = seq.pose_at(subframe_times(t_mid, exposure_s, path_instants(exposure_s, dt), "endpoints"))
+    pl = blur_path_lengths(depth_m, K, T_mid, poses, distortion=seq.intrinsics.distortion)
+    return float(pl.mean()) if pl.size else 0.0
+
+
+def exposure_for_path(seq: Sequence, depth_m: np.ndarray, K: np.ndarray, T_mid: np.ndarray, t_mid: float,
+                      target_px: float, dt: float, max_exposure_s: float) -> tuple[float, float]:
+    """The exposure (s) whose :func:`motion_path_px` is ``target_px``, and the length it reaches.
+
+    The path length never falls as the (centred) exposure grows, and grows in proportion at constant velocity, so
+    the search steps ``E ← E · target / length(E)`` from one frame interval while it stays inside the bracket of
+    exposures known to be too short / too long, and halves the bracket otherwise (a trajectory whose speed changes
+    within the window). It stops within :data:`PATH_SEARCH_TOLERANCE` or at ``max_exposure_s`` (the camera moved
+    too little: the returned length falls short of the target)."""
+    lo, hi = 0.0, math.inf
+    E = min(dt if dt > 0 else max_exposure_s, max_exposure_s)
+    P = motion_path_px(seq, depth_m, K, T_mid, t_mid, E, dt)
+    for _ in range(60):
+        if abs(P - target_px) <= PATH_SEARCH_TOLERANCE * target_px:
+            break
+        if P < target_px:
+            lo = E
+            if E >= max_exposure_s:
+                break
+        else:
+            hi = E
+        step = E * target_px / P if P > 1e-9 else math.inf
+        E_new = step if lo < step < hi else (0.5 * (lo + hi) if math.isfinite(hi) else 2.0 * E)
+        E = min(E_new, max_exposure_s)
+        P = motion_path_px(seq, depth_m, K, T_mid, t_mid, E, dt)
+    return float(E), float(P)
+
+
+def lens_for_radius(lens: ThinLens, depth_m: np.ndarray, fx: float, target_px: float,
+                    max_radius_px: float) -> tuple[ThinLens, float]:
+    """``lens`` with the f-number whose mean circle-of-confusion radius over the valid depth of ``depth_m`` is
+    ``target_px`` (radii clipped at ``max_radius_px`` as :func:`apply_defocus` clips them), and the mean reached.
+
+    The thin-lens radius is proportional to 1/N (:func:`coc_diameter_px`), so the clipped mean falls with N and
+    a bisection on log N finds it; a target above what the clip and the in-focus pixels allow stops at the
+    widest aperture tried (N = 0.01) and returns the smaller mean it reaches."""
+    d = np.asarray(depth_m, dtype=np.float64)
+    d = d[d > 0]
+    if not d.size:
+        raise ConfigError("a graded defocus pair needs valid depth in the mid-exposure frame")
+    r1 = coc_diameter_px(d, ThinLens(lens.focal_length_mm, 1.0, lens.focus_m), fx) / 2.0  # radius at N = 1
+
+    def mean_r(n: float) -> float:
+        return float(np.minimum(r1 / n, max_radius_px).mean())
+
+    lo, hi = np.log(0.01), np.log(1e4)
+    if mean_r(np.exp(lo)) <= target_px:
+        n = float(np.exp(lo))
+    else:
+        for _ in range(60):
+            mid_ = 0.5 * (lo + hi)
+            if mean_r(np.exp(mid_)) > target_px:
+                lo = mid_
+            else:
+                hi = mid_
+        n = float(np.exp(0.5 * (lo + hi)))
+    return ThinLens(lens.focal_length_mm, n, lens.focus_m), mean_r(n)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -383,7 +501,10 @@ def _synthesize_frame(seq, ctx: _Context, cfg: SynthConfig, i: int, out: Path
     frame = seq[i]
     rng = np.random.default_rng([cfg.seed, i])
     blur_type = "motion"
-    if cfg.pairs:
+    grade = pair_grade(cfg, i) if cfg.pairs else PairGrade(None, None, None)
+    if grade.blur_type is not None:
+        blur_type = grade.blur_type
+    elif cfg.pairs:
         blur_type = str(rng.choice(list(cfg.pair_types)))
     frac = exposure_fraction(cfg, i, rng)
     if cfg.exposure_s is None:
@@ -396,7 +517,11 @@ def _synthesize_frame(seq, ctx: _Context, cfg: SynthConfig, i: int, out: Path
     if not cfg.pairs:
         blur_type = ("mixed" if E > 0 else "defocus") if use_defocus else ("motion" if E > 0 else "none")
     t_mid = frame.timestamp_s
-    times = subframe_times(t_mid, E, cfg.subframes)
+    graded: dict[str, Any] = {}
+    if grade.amount_px is not None:  # graded: the exposure and the lens solved for the amount
+        lens, E, graded = _graded_blur(seq, ctx, cfg, i, blur_type, grade.amount_px, float(t_mid))
+        use_defocus = lens is not None
+    times = subframe_times(t_mid, E, cfg.subframes if E > 0 or grade.amount_px is None else 1)
 
     acc = None
     mid: Latent | None = None
@@ -424,12 +549,20 @@ def _synthesize_frame(seq, ctx: _Context, cfg: SynthConfig, i: int, out: Path
     shade = gain if ctx.vignette is None else ctx.vignette[..., None] * gain
     blur_lin = blur_lin * shade if (gain != 1.0 or ctx.vignette is not None) else blur_lin
     sharp_lin = mid.rgb * shade if (gain != 1.0 or ctx.vignette is not None) else mid.rgb
-    if cfg.noise:
+    cond = grade.condition
+    both_noise = cond in ("noise", "noise+jpeg")
+    both_jpeg = (cfg.jpeg_quality or PAIR_JPEG_QUALITY) if cond in ("jpeg", "noise+jpeg") else None
+    if cfg.noise if cond is None else both_noise:
         blur_lin = poisson_gaussian(blur_lin, cfg.noise_gain * gain, cfg.noise_read, rng)
+    if both_noise:  # the sharp image through the same sensor at zero blur, its own noise draw
+        sharp_lin = poisson_gaussian(sharp_lin, cfg.noise_gain * gain, cfg.noise_read,
+                                     np.random.default_rng([cfg.seed, i, 2]))
     blur8 = encode_response(blur_lin, sensor)
     sharp8 = encode_response(sharp_lin, sensor)
-    if cfg.jpeg_quality is not None:
+    if cond is None and cfg.jpeg_quality is not None:
         blur8 = jpeg_roundtrip(blur8, cfg.jpeg_quality)
+    if both_jpeg is not None:  # both images JPEG-compressed; stored as PNG so nothing is compressed twice
+        blur8, sharp8 = jpeg_roundtrip(blur8, both_jpeg), jpeg_roundtrip(sharp8, both_jpeg)
 
     # ground truth geometry and blur measures
     T_mid = mid.T_wc
@@ -452,15 +585,22 @@ def _synthesize_frame(seq, ctx: _Context, cfg: SynthConfig, i: int, out: Path
         path_mean, path_max = float(mag.mean()), float(mag.max())
     elif E == 0:
         path_mean = path_max = 0.0
+    if graded:  # the searched length (sampled finely enough for long exposures) is the frame's blur path
+        path_mean = graded["motion_path_px"]
 
     name = frame.name
-    ext = ".jpg" if cfg.jpeg_quality is not None else ".png"
+    ext = ".jpg" if cfg.jpeg_quality is not None and cond is None else ".png"
     rec: dict[str, Any] = {"index": i, "timestamp_s": t_mid, "name": name, "blur_type": blur_type,
                            "exposure_fraction": float(E / dt) if dt > 0 else 0.0, "exposure_s": float(E),
                            "subframes": cfg.subframes, "blur_path_mean_px": path_mean, "blur_path_max_px": path_max,
                            "defocus_radius_mean_px": float(np.mean([r.mean() for r in radii])) if radii else 0.0,
                            "defocus_radius_max_px": float(max(r.max() for r in radii)) if radii else 0.0,
                            "gain": float(gain), "source_rgb": str(frame.rgb_path) if frame.rgb_path else None}
+    if cfg.pairs:  # what pairs.csv records of the sensor treatment (and, graded, the amount asked for and reached)
+        rec.update({"amount_px": grade.amount_px, "condition": cond or "",
+                    "noise": bool(cfg.noise if cond is None else both_noise),
+                    "jpeg_quality": (cfg.jpeg_quality if cond is None else both_jpeg),
+                    "sensor_sides": "blur" if cond is None else "both", **graded})
     if T_mid is not None:
         rec["T_wc"] = pose_to_tum(T_mid).tolist()
         rec["T_wc_start"] = pose_to_tum(T_start).tolist()
@@ -479,6 +619,29 @@ def _synthesize_frame(seq, ctx: _Context, cfg: SynthConfig, i: int, out: Path
             writes.append((out / files[-1], depth_to_png16(depth), q))
     rec["files"] = files
     return rec, writes
+
+
+def _graded_blur(seq, ctx: _Context, cfg: SynthConfig, i: int, blur_type: str, amount_px: float, t_mid: float
+                 ) -> tuple[ThinLens | None, float, dict[str, Any]]:
+    """Lens and exposure (s) of graded pair ``i``: motion = blur-path length ``amount_px``, defocus = mean
+    circle-of-confusion radius ``amount_px``, mixed = half of each (so the recorded total, path + radius, is the
+    amount). Returns ``(lens or None, exposure_s, record fields)``."""
+    mid = ctx.source.latent(i, t_mid)
+    if mid.depth_m is None or mid.T_wc is None:
+        raise ConfigError(f"graded pairs need depth and a pose at frame {i} of {seq.name} (an RGB-D sequence with "
+                          "poses, or the demo)")
+    motion_px = amount_px if blur_type == "motion" else (amount_px / 2 if blur_type == "mixed" else 0.0)
+    radius_px = amount_px if blur_type == "defocus" else (amount_px / 2 if blur_type == "mixed" else 0.0)
+    E, path = 0.0, 0.0
+    if motion_px > 0:
+        E, path = exposure_for_path(seq, mid.depth_m, ctx.K, mid.T_wc, t_mid, motion_px, ctx.dt,
+                                    cfg.pair_max_exposure * ctx.dt)
+    lens, radius = None, 0.0
+    if radius_px > 0:
+        assert ctx.lens is not None
+        lens, radius = lens_for_radius(ctx.lens, mid.depth_m, ctx.fx, radius_px, cfg.max_coc_radius_px)
+    return lens, E, {"motion_path_px": path, "defocus_radius_px": radius,
+                     "f_number": lens.f_number if lens is not None else None}
 
 
 def _sensor_depth(seq, ctx: _Context, frame, i: int, times: np.ndarray, sub_depths: list, mid: Latent,
@@ -512,6 +675,24 @@ def _sensor_depth(seq, ctx: _Context, frame, i: int, times: np.ndarray, sub_dept
     return depth
 
 
+PAIR_GRADE_COLUMNS = ("amount_px", "condition", "noise", "jpeg_quality", "sensor_sides", "motion_path_px",
+                      "defocus_radius_px")
+"""pairs.csv columns after the first nine: ``amount_px`` the graded amount asked for (empty: not graded),
+``condition`` (clean | noise | jpeg | noise+jpeg; empty: not set), ``noise`` (1: Poisson–Gaussian noise),
+``jpeg_quality`` (empty: none), ``sensor_sides`` (``both``: the sharp image had the same noise / JPEG; ``blur``:
+only the blurry one), ``motion_path_px`` / ``defocus_radius_px`` (graded: the blur-path length and mean
+circle-of-confusion radius reached; ``blur_amount_px`` is their sum)."""
+
+
+def _grade_cells(r: dict) -> list[str]:
+    def num(v):
+        return "" if v is None else f"{v:.4f}"
+
+    return [num(r.get("amount_px")), r.get("condition", ""), "1" if r.get("noise") else "0",
+            "" if r.get("jpeg_quality") is None else str(r["jpeg_quality"]), r.get("sensor_sides", "blur"),
+            num(r.get("motion_path_px")), num(r.get("defocus_radius_px"))]
+
+
 def _finalize(out: Path, seq: Sequence, cfg: SynthConfig, recs: list[dict], writer: TumWriter | None,
               source_kind: str) -> list[str]:
     from ..geometry import pose_from_tum
@@ -520,15 +701,17 @@ def _finalize(out: Path, seq: Sequence, cfg: SynthConfig, recs: list[dict], writ
         buf = _io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(["sharp", "blur", "blur_type", "blur_amount_px", "defocus_radius_max_px", "exposure_s", "source",
-                    "source_frame", "timestamp_s"])
+                    "source_frame", "timestamp_s"] + list(PAIR_GRADE_COLUMNS))
         for r in recs:
             amount = r["blur_path_mean_px"] if r["blur_type"] != "defocus" else 0.0
             if r["blur_type"] in ("defocus", "mixed"):
                 amount = (amount or 0.0) + r["defocus_radius_mean_px"]
+            if r.get("amount_px") is not None:  # graded: the path and the mean radius reached (valid depth)
+                amount = r["motion_path_px"] + r["defocus_radius_px"]
             w.writerow([r["files"][0], r["files"][1], r["blur_type"],
                         "" if amount is None else f"{amount:.4f}", f"{r['defocus_radius_max_px']:.4f}",
                         f"{r['exposure_s']:.6f}", seq.name, r["source_rgb"] or f"{seq.name}:{r['index']}",
-                        f"{r['timestamp_s']:.6f}"])
+                        f"{r['timestamp_s']:.6f}"] + _grade_cells(r))
         write_text_atomic(out / "pairs.csv", buf.getvalue())
         return ["sharp/", "blur/", "pairs.csv", "manifest.json", "config.yaml"]
     assert writer is not None
