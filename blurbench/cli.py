@@ -573,6 +573,41 @@ def cmd_bench_synth(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------------------------------------------------
 
 
+def cmd_train_detector(args: argparse.Namespace) -> int:
+    from .learn.data import TrainData
+    from .learn.train import TrainConfig
+
+    data = TrainData(shared=args.shared_data, stride=args.stride, val_fraction=args.val_fraction,
+                     demo=not args.no_demo, demo_frames=args.demo_frames, max_pairs=args.max_pairs, seed=args.data_seed,
+                     workers=args.workers)
+    if args.evaluate_only:
+        from .learn.evaluate import evaluate_detector
+
+        out = Path(args.out)
+        res = evaluate_detector(args.shared_data, out, out / "heldout-data", model=args.model,
+                                workers=args.workers, progress=not args.quiet)
+        print((out / "heldout.md").read_text())
+        print(f"wrote {out / 'heldout.csv'}, heldout.md, heldout.json ({len(res['rows'])} rows)")
+        return 0
+    from .learn.detector import train_detector
+
+    cfg = TrainConfig(steps=args.steps, batch=args.batch, crop=args.crop, lr=args.lr, cls_weight=args.cls_weight,
+                      min_scale=args.min_scale, val_every=args.val_every, checkpoint_every=args.checkpoint_every, max_minutes=args.max_minutes,
+                      seed=args.seed, device=args.device, threads=args.threads)
+    res = train_detector(data, cfg, args.out, resume=args.resume, progress=not args.quiet, ship=args.ship,
+                         evaluate=args.evaluate)
+    v = res["validation"]
+    print(f"trained {res['parameters']} parameters for {res['steps']} steps ({res['stopped']}, {res['seconds']:.0f} s) "
+          f"on {res['pairs']['train']} pairs; validation AUC {v['auc']:.4f}, pair accuracy {v['pair_accuracy']:.1f} % "
+          f"(step {v['step']}); onnxruntime {res['timing']['ms_1_thread']:.2f} ms (1 thread), "
+          f"{res['timing']['ms_2_threads']:.2f} ms (2 threads) per 320x240 frame")
+    print(f"wrote {res['onnx']} (+ .json, sha256 {res['sha256'][:16]}...), curves.png, data_manifest.json"
+          + (f"; shipped to {res['shipped']}" if res.get("shipped") else ""))
+    if args.evaluate:
+        print((Path(args.out) / "heldout.md").read_text())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     # only torch-free modules here (config dataclasses, DemoInput): `blurbench --help` must start fast; each command
     # imports what it needs when it runs (tests/test_cli_startup.py)
@@ -946,6 +981,64 @@ def build_parser() -> argparse.ArgumentParser:
                      help="where the artefact score-scaling.json goes (default: reports/bench)")
     bsc.add_argument("--no-write", action="store_true", help="print only; write no artefact")
     bsc.set_defaults(func=cmd_bench_score)
+
+    tr = sub.add_parser("train", help="train models here from blurbench's own synthesis (the learned blur detector)")
+    trsub = tr.add_subparsers(dest="train_command", metavar="MODEL", required=True)
+    td = trsub.add_parser("detector", help="train the learned blur detector (a small CNN) on graded pairs from the "
+                                           "training sources, export it to ONNX (+ sidecar), optionally ship and judge "
+                                           "it on held-out sources",
+                          description="Synthesize graded pairs (motion, defocus, mixed; 0.5-16 px; clean, noise, JPEG) "
+                                      "from the 7-Scenes frames 0-299 and the demo scene only, train a ~80k-parameter "
+                                      "CNN with a pairwise ranking + classification loss on random crops, validate on "
+                                      "held-back frames of those sources, and write OUT/detector_cnn.onnx + .json "
+                                      "(SHA-256, data manifest, validation figures, onnxruntime timing), curves.png and "
+                                      "data_manifest.json. --ship copies the model into the package (learned_cnn); "
+                                      "--evaluate judges it on the held-out sources (7-Scenes frames 300-499, GoPro, "
+                                      "Levin, real blurry photographs, TUM labels).")
+    _add_common(td)
+    td.add_argument("--out", default="out/train-detector", metavar="DIR",
+                    help="output folder (default: out/train-detector; rerun with --resume to continue)")
+    td.add_argument("--shared-data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
+                    metavar="DIR", help="folder holding 7scenes_redkitchen/ and the held-out sources (default: "
+                                        "../shared/data beside the checkout)")
+    td.add_argument("--steps", type=int, default=3000, help="optimiser steps in all (default: 3000)")
+    td.add_argument("--max-minutes", type=float, default=None, metavar="M",
+                    help="stop training after M minutes of wall time, then export the best weights (default: no limit)")
+    td.add_argument("--batch", type=int, default=16, help="pairs per step (default: 16)")
+    td.add_argument("--crop", type=int, default=128, help="square random-crop side in pixels (default: 128)")
+    td.add_argument("--lr", type=float, default=2e-3, help="peak AdamW learning rate (default: 0.002)")
+    td.add_argument("--cls-weight", type=float, default=0.5,
+                    help="weight of the classification term beside the pairwise ranking term (default: 0.5)")
+    td.add_argument("--min-scale", type=float, default=0.5,
+                    help="scale augmentation: half of the crops come from a window up to 1/MIN_SCALE times larger, "
+                         "shrunk to the crop (1: off; default: 0.5)")
+    td.add_argument("--val-every", type=int, default=250, help="validate every N steps (default: 250)")
+    td.add_argument("--checkpoint-every", type=int, default=250, help="write checkpoint.pt every N steps (default: 250)")
+    td.add_argument("--seed", type=int, default=0, help="training seed: initial weights and crops (default: 0)")
+    td.add_argument("--data-seed", type=int, default=0, help="synthesis seed of the training pairs (default: 0)")
+    td.add_argument("--stride", type=int, default=1,
+                    help="every N-th 7-Scenes training frame becomes a pair (default: 1: all 300)")
+    td.add_argument("--val-fraction", type=float, default=0.15,
+                    help="last fraction of each source's frames used for validation only (default: 0.15)")
+    td.add_argument("--no-demo", action="store_true", help="leave the demo scene out of the training sources")
+    td.add_argument("--demo-frames", type=int, default=300,
+                    help="demo frames rendered (every 4th becomes a pair; default: 300)")
+    td.add_argument("--max-pairs", type=int, default=None, metavar="N",
+                    help="at most N pairs per synthesized set (a small trial run; default: all)")
+    td.add_argument("--device", default="auto", help="torch device: auto (CUDA when present), cpu, cuda[:N] "
+                                                     "(default: auto)")
+    td.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    td.add_argument("--workers", type=int, default=1, help="synthesis / scoring worker processes (default: 1)")
+    td.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt (same settings and data)")
+    td.add_argument("--ship", action="store_true",
+                    help="copy the exported model into the package (blurbench/data/models/), registered as learned_cnn")
+    td.add_argument("--evaluate", action="store_true",
+                    help="after training, judge the model on the held-out sources (OUT/heldout.csv, .md, .json)")
+    td.add_argument("--evaluate-only", action="store_true",
+                    help="no training: judge --model (default: the shipped learned_cnn) on the held-out sources")
+    td.add_argument("--model", default=None, metavar="FILE.onnx",
+                    help="with --evaluate-only: the exported model to judge (its sidecar beside it; default: shipped)")
+    td.set_defaults(func=cmd_train_detector)
     return p
 
 

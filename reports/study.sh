@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # The blur-detector study on the data at hand, reproducibly: build the graded pair datasets, collect every real
 # labelled source, rank the offline panel and compute the detector-user statistics, write reports/study/.
-# Run from the repository root after ./run.sh setup. Counts are chosen for the 15-minute target on 2 cores
-# (issue 13): 288 7-Scenes pairs + 72 demo pairs (6 amounts x 3 types x 4 sensor conditions, 4 and 1 of each),
-# 32 Levin pairs, the GoPro pair, 15 real blurry photographs and the labelled TUM frames. Estimated on 2 idle cores
-# from measured rates (synthesis ~1.0 core-s per 7-Scenes pair, ~3.4 per 320x240 demo pair; the panel ~0.55 s per
-# 640x480 image): synthesis ~4.5 min, rank-metrics ~4 min. N_7SCENES, N_DEMO, METRICS: smaller smoke runs.
+# Run from the repository root after ./run.sh setup. The graded grid is 6 amounts x 3 types x 4 sensor conditions
+# (72 combinations): the 500 bundled 7-Scenes frames at stride 5 from frame 8 give 99 pairs (N_7SCENES caps them),
+# the demo 72; with them 32 Levin pairs, the GoPro pair, 15 real blurry photographs and the labelled TUM frames.
+# Measured on 2 cores (2026-12-20): 3 min 13 s for the whole script, the offline panel. N_7SCENES, N_DEMO, METRICS:
+# smaller smoke runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BB=.venv/bin/blurbench

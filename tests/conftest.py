@@ -38,3 +38,23 @@ def tum_groundtruth_dir(shared_data: Path) -> Path:
 def tum_associations_dir(shared_data: Path) -> Path:
     """``shared/data/tum_associations`` (real rgb<->depth association lists)."""
     return _shared_file("tum_associations")
+
+
+def _write_arc_trajectory(path: Path, n: int, noise_m: float, seed: int) -> None:
+    """A TUM trajectory of ``n`` poses 50 ms apart along a gentle arc, positions perturbed by N(0, noise_m)."""
+    import numpy as np
+
+    from blurbench.geometry import make_T, rotation_exp
+    from blurbench.trajectory import write_tum_trajectory
+
+    rng = np.random.default_rng(seed)
+    T = np.stack([make_T(rotation_exp(np.array([0.0, 0.01 * k, 0.0])), np.array([0.01 * k, 0.002 * k, 0.0]))
+                  for k in range(n)])
+    T[:, :3, 3] += rng.normal(0, noise_m, (n, 3))
+    write_tum_trajectory(path, np.arange(n) * 0.05, T)
+
+
+@pytest.fixture()
+def write_arc_trajectory():
+    """``write(path, n, noise_m, seed)``: a small synthetic TUM trajectory (see :func:`_write_arc_trajectory`)."""
+    return _write_arc_trajectory

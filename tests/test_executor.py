@@ -129,22 +129,11 @@ def test_rank_metrics_outputs_identical_through_dask(tmp_path, images, dask_clus
         assert (tmp_path / "local" / name).read_bytes() == (tmp_path / "dask" / name).read_bytes(), name
 
 
-def _tum(path: Path, n: int, noise: float, seed: int) -> None:
-    from blurbench.geometry import make_T, rotation_exp
-    from blurbench.trajectory import write_tum_trajectory
-
-    rng = np.random.default_rng(seed)
-    T = np.stack([make_T(rotation_exp(np.array([0.0, 0.01 * k, 0.0])), np.array([0.01 * k, 0.002 * k, 0.0]))
-                  for k in range(n)])
-    T[:, :3, 3] += rng.normal(0, noise, (n, 3))
-    write_tum_trajectory(path, np.arange(n) * 0.05, T)
-
-
-def test_suite_figures_identical_through_dask_and_failures_recorded(tmp_path, dask_cluster):
+def test_suite_figures_identical_through_dask_and_failures_recorded(tmp_path, dask_cluster, write_arc_trajectory):
     from blurbench import suite as S
 
-    _tum(tmp_path / "gt.txt", 60, 0.0, 0)
-    _tum(tmp_path / "est.txt", 60, 0.005, 1)
+    write_arc_trajectory(tmp_path / "gt.txt", 60, 0.0, 0)
+    write_arc_trajectory(tmp_path / "est.txt", 60, 0.005, 1)
     jobs = [{"name": "traj/se3", "kind": "eval", "est": "{shared}/est.txt", "gt": "{shared}/gt.txt",
              "alignment": "se3", "plots": False},
             {"name": "traj/sim3", "kind": "eval", "est": "{shared}/est.txt", "gt": "{shared}/gt.txt",

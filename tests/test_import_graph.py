@@ -47,6 +47,15 @@ they are all that :data:`RASTER_MAY_IMPORT` allows the rasteriser."""
 RASTER_MAY_IMPORT = FLOOR
 """What ``blurbench.raster`` may import besides itself (in practice: native, ssim)."""
 
+SYSTEM = frozenset({
+    "blurbench.slam",  # the SLAM system
+    "blurbench.learn",  # the learned detector trained here (blurbench train detector): synth, metrics, datasets
+})
+"""Floor 3 (ARCHITECTURE.md, Layers): systems built on the tools; only the commands (:data:`COMMANDS`) and floor 3
+itself import them."""
+COMMANDS = frozenset({"blurbench.cli", "blurbench.__main__", "blurbench.bench", "blurbench.suite", "blurbench.sweep"})
+"""Floor 4: the command layer."""
+
 
 def module_files(root: Path = ROOT) -> dict[str, Path]:
     """``{dotted module name: file}`` of every ``.py`` file under the package (``__init__.py`` is the package)."""
@@ -199,6 +208,12 @@ def test_the_rasteriser_stands_on_the_floor_only():
     bad = {(a, b): w for (a, b), w in package_graph().items() if a == "blurbench.raster" and b not in RASTER_MAY_IMPORT}
     assert not bad, ("blurbench.raster imports above its floor (allowed: " + ", ".join(sorted(RASTER_MAY_IMPORT)) +
                      "):\n" + "\n".join(f"  -> {b}: {', '.join(w)}" for (_, b), w in sorted(bad.items())))
+
+
+def test_the_system_floor_is_imported_only_from_floors_3_and_4():
+    bad = {(a, b): w for (a, b), w in package_graph().items() if b in SYSTEM and a not in SYSTEM | COMMANDS}
+    assert not bad, ("modules below floor 3 import " + ", ".join(sorted(SYSTEM)) + ":\n" +
+                     "\n".join(f"  {a} -> {b}: {', '.join(w)}" for (a, b), w in sorted(bad.items())))
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import yaml
 
@@ -22,25 +21,14 @@ from blurbench.sweep import load_sweep, run_sweep
 BLURBENCH = Path(sys.executable).with_name("blurbench")
 
 
-def _tum(path: Path, n: int, noise: float, seed: int) -> None:
-    from blurbench.geometry import make_T, rotation_exp
-    from blurbench.trajectory import write_tum_trajectory
-
-    rng = np.random.default_rng(seed)
-    T = np.stack([make_T(rotation_exp(np.array([0.0, 0.01 * k, 0.0])), np.array([0.01 * k, 0.002 * k, 0.0]))
-                  for k in range(n)])
-    T[:, :3, 3] += rng.normal(0, noise, (n, 3))
-    write_tum_trajectory(path, np.arange(n) * 0.05, T)
-
-
 @pytest.fixture()
-def eval_spec(tmp_path):
+def eval_spec(tmp_path, write_arc_trajectory):
     """An eval sweep of small fast jobs: 3 alignments x 2 estimates x 2 seeds on 200-pose trajectories."""
     data = tmp_path / "data"
     data.mkdir()
-    _tum(data / "gt.txt", 200, 0.0, 0)
-    _tum(data / "near.txt", 200, 0.002, 1)
-    _tum(data / "far.txt", 200, 0.02, 2)
+    write_arc_trajectory(data / "gt.txt", 200, 0.0, 0)
+    write_arc_trajectory(data / "near.txt", 200, 0.002, 1)
+    write_arc_trajectory(data / "far.txt", 200, 0.02, 2)
     spec = {"kind": "eval", "shared": "data", "seeds": 2,
             "sequences": {"near": {"est": "{shared}/near.txt", "gt": "{shared}/gt.txt"},
                           "far": {"est": "{shared}/far.txt", "gt": "{shared}/gt.txt"}},

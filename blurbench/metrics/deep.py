@@ -11,7 +11,11 @@ ONNX: every ``<weights>/onnx/<name>.onnx`` with a sidecar ``<name>.json`` is reg
 (``<weights>`` = ``$BLURBENCH_WEIGHTS`` or ``~/.cache/blurbench/weights``). The model takes one float32 input
 ``[1, 3, H, W]`` (RGB, in [0, 1] unless the sidecar gives ``mean``/``std``) and returns one score. Sidecar keys:
 ``lower_better`` (bool, required), ``size`` ([H, W] to resize to, or null), ``mean``/``std`` (per channel),
-``colour`` ("srgb" or "linear"), ``range``, ``citation``.
+``colour`` ("srgb" or "linear"), ``range``, ``citation``, ``sha256`` (optional: the model file's SHA-256; when
+given, the metric is unavailable, with the reason, while the file does not match it).
+
+:func:`register_onnx_file` registers one model under any name (the shipped learned detector,
+:mod:`blurbench.metrics.learned`, goes through it too).
 """
 
 from __future__ import annotations
@@ -112,10 +116,44 @@ def _register_pyiqa() -> None:
                         available=functools.partial(_pyiqa_available, name))(fn)
 
 
+ONNX_INSTALL_HINT = "pip install 'blurbench[onnx]' (onnxruntime)"
+"""What to install for every ONNX-backed metric."""
+
+
 def _onnx_available() -> tuple[bool, str]:
     if importlib.util.find_spec("onnxruntime") is None:
-        return False, "onnxruntime is not installed (pip install onnxruntime)"
+        return False, f"onnxruntime is not installed ({ONNX_INSTALL_HINT})"
     return True, ""
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 (hex) of a file's bytes."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+_SHA_CACHE: dict[tuple[str, int, int], str] = {}
+"""(path, size, mtime_ns) -> SHA-256: a metric is built per image, its file hashed once while unchanged."""
+
+
+def onnx_file_problem(model: Path, meta: dict[str, Any]) -> str:
+    """Why the model file cannot be used ("" when it can): missing, or not the SHA-256 its sidecar records."""
+    if not model.is_file():
+        return f"model file {model} is missing"
+    want = meta.get("sha256")
+    if want:
+        st = model.stat()
+        k = (str(model), st.st_size, st.st_mtime_ns)
+        got = _SHA_CACHE.get(k) or _SHA_CACHE.setdefault(k, file_sha256(model))
+        if got != want:
+            return (f"{model}: SHA-256 {got} does not match the {want} its sidecar {model.with_suffix('.json').name} "
+                    "records (a corrupted or replaced file; reinstall it or retrain)")
+    return ""
 
 
 @functools.cache
@@ -136,6 +174,46 @@ def _read_sidecar(path: Path) -> dict[str, Any]:
     return meta
 
 
+ONNX_FILES: dict[str, Path] = {}
+"""Registered ONNX metric -> its model file (``weights list``)."""
+
+
+def register_onnx_file(model: Path, key: str, meta: dict[str, Any], *, aliases: tuple[str, ...] = (),
+                       reference: str = "user model") -> str:
+    """Register ``model`` (an ONNX file, sidecar keys in the module docstring, already read into ``meta``) as
+    metric ``key``: one float32 input ``[1, 3, H, W]``, one score out, through onnxruntime on the CPU."""
+    model = Path(model)
+
+    def fn(x: np.ndarray, _path: str = str(model), _meta: dict = meta, device: str = "cpu") -> float:
+        img = x.astype(np.float32)
+        if _meta.get("size"):
+            import cv2
+
+            h, w = _meta["size"]
+            img = cv2.resize(img, (int(w), int(h)), interpolation=cv2.INTER_AREA)
+        if _meta.get("mean") is not None:
+            img = (img - np.asarray(_meta["mean"], np.float32)) / np.asarray(_meta.get("std", [1, 1, 1]), np.float32)
+        sess = _onnx_session(_path)
+        inp = sess.get_inputs()[0].name
+        out = sess.run(None, {inp: np.ascontiguousarray(img.transpose(2, 0, 1))[None]})
+        return float(np.asarray(out[0]).reshape(-1)[0])
+
+    def available() -> tuple[bool, str]:
+        ok, why = _onnx_available()
+        if not ok:
+            return ok, why
+        problem = onnx_file_problem(model, meta)
+        return (not problem), problem
+
+    rng = tuple(meta.get("range", (None, None)))
+    register_metric(key, lower_better=meta["lower_better"], score_range=(rng[0], rng[1]), input="rgb",
+                    colour=meta.get("colour", "srgb"), family="deep", citation=meta.get("citation", str(model)),
+                    backend="onnx", aliases=aliases, reference=reference, min_size=int(meta.get("min_size", 8)),
+                    available=available)(fn)
+    ONNX_FILES[key] = model
+    return key
+
+
 def register_onnx_models(folder: Path | None = None) -> list[str]:
     """Register every ``<name>.onnx`` + ``<name>.json`` in ``folder`` (default ``<weights>/onnx``)."""
     folder = folder or weights_dir() / "onnx"
@@ -150,27 +228,7 @@ def register_onnx_models(folder: Path | None = None) -> list[str]:
         if not side.is_file():
             log.warning("%s has no sidecar %s (lower_better, size, mean/std); not registered", model, side.name)
             continue
-        meta = _read_sidecar(side)
-
-        def fn(x: np.ndarray, _path: str = str(model), _meta: dict = meta, device: str = "cpu") -> float:
-            import cv2
-
-            img = x.astype(np.float32)
-            if _meta.get("size"):
-                h, w = _meta["size"]
-                img = cv2.resize(img, (int(w), int(h)), interpolation=cv2.INTER_AREA)
-            if _meta.get("mean") is not None:
-                img = (img - np.asarray(_meta["mean"], np.float32)) / np.asarray(_meta.get("std", [1, 1, 1]), np.float32)
-            sess = _onnx_session(_path)
-            inp = sess.get_inputs()[0].name
-            out = sess.run(None, {inp: np.ascontiguousarray(img.transpose(2, 0, 1))[None]})
-            return float(np.asarray(out[0]).reshape(-1)[0])
-
-        rng = tuple(meta.get("range", (None, None)))
-        register_metric(key, lower_better=meta["lower_better"], score_range=(rng[0], rng[1]), input="rgb",
-                        colour=meta.get("colour", "srgb"), family="deep", citation=meta.get("citation", str(model)),
-                        backend="onnx", reference="user model", min_size=8, available=_onnx_available)(fn)
-        names.append(key)
+        names.append(register_onnx_file(model, key, _read_sidecar(side)))
     return names
 
 
@@ -186,7 +244,7 @@ def weights_table() -> list[dict[str, Any]]:
             where = ", ".join(str(pyiqa_cache_dir() / f) for f in files) if files else f"{pyiqa_cache_dir()}/ " \
                 "(files: see pyiqa's model zoo)"
         else:
-            where = str(weights_dir() / "onnx" / f"{key[5:]}.onnx")
+            where = str(ONNX_FILES.get(key, weights_dir() / "onnx" / f"{key[5:]}.onnx"))
         rows.append({"metric": key, "backend": spec.backend, "weights": where, "package": ok, "why_not": why})
     return rows
 
