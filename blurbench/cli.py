@@ -357,7 +357,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     if args.suite:
         work = Path(args.work)
         suite.run_suite(args.suite, work, shared_data=args.shared_data, progress=not args.quiet,
-                        **_executor_kwargs(args))
+                        resume=args.resume, **_executor_kwargs(args))
         folders.append(str(work))
     if not folders:
         raise BlurbenchError("nothing to report: give result folders and/or --suite FILE")
@@ -693,6 +693,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--suite", default=None, metavar="FILE",
                    help="run the jobs of a suite file first (e.g. reports/suite.yaml) and include their results")
     r.add_argument("--work", default="out/report", metavar="DIR", help="where suite jobs write (default: out/report)")
+    r.add_argument("--resume", action="store_true",
+                   help="with --suite: skip the jobs a previous run into the same --work finished (same options, seed "
+                        "and blurbench version: their content key), unless a job they read runs again")
     r.add_argument("--shared-data", default=None, metavar="DIR",
                    help="the shared data folder for {shared} in the suite (default: ../shared/data beside the checkout)")
     r.add_argument("--out", default="reports", metavar="DIR", help="where the leaderboard goes (default: reports)")

@@ -229,9 +229,33 @@ def job_dependencies(jobs: list[Job], work: Path) -> dict[str, set[str]]:
     return deps
 
 
+DONE_MARKER = ".suite-job.json"
+"""Written into a job's result folder when it finished: its content key (:func:`job_key`)."""
+
+
+def job_key(job: Job, seed: int | None) -> str:
+    """The content key of a suite job: SHA-256 of its kind, data kind, options (after substitution), the seed the
+    suite runs it with and the blurbench version."""
+    import hashlib
+
+    from . import __version__
+
+    blob = json.dumps({"name": job.name, "kind": job.kind, "data_kind": job.data_kind, "options": job.options,
+                       "seed": seed, "version": __version__}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _finished(out: Path, key: str) -> bool:
+    try:
+        return json.loads((out / DONE_MARKER).read_text()).get("key") == key
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def run_suite(suite_path: str | Path, work_dir: str | Path, shared_data: str | Path | None = None,
               progress: bool = True, seed: int | None = None, kinds: tuple[str, ...] | None = None,
-              executor: str | Any | None = None, workers: int = 1, scheduler: str | None = None) -> list[str]:
+              executor: str | Any | None = None, workers: int = 1, scheduler: str | None = None,
+              resume: bool = False) -> list[str]:
     """Run the jobs of a suite file (module docstring) into ``work_dir``; returns the result folders written, in
     the suite's order.
 
@@ -240,6 +264,9 @@ def run_suite(suite_path: str | Path, work_dir: str | Path, shared_data: str | P
     (:func:`measure_spread` reruns the ``slam`` jobs and the ``synthesize`` jobs they read). ``executor``,
     ``workers``, ``scheduler``: where the jobs of a wave run (:func:`blurbench.executor.run_tasks`; default one
     after another in this process). Raises :class:`SuiteJobsFailed` after the other jobs finished when jobs failed.
+    ``resume``: skip a job whose folder holds the marker of a finished run with the same content key
+    (:func:`job_key`) unless a job it reads ran again (a marked job of another key has its old outputs,
+    ``<name>`` and ``<name>-data``, removed first); every finished job writes the marker.
     """
     from .executor import TaskFailure, open_executor, run_tasks
 
@@ -253,7 +280,9 @@ def run_suite(suite_path: str | Path, work_dir: str | Path, shared_data: str | P
     deps = job_dependencies(jobs, work)
     order = {j.name: k for k, j in enumerate(jobs)}
     done: dict[str, str] = {}
+    ran: set[str] = set()
     failures: dict[str, Any] = {}
+    keys = {j.name: job_key(j, seed) for j in jobs}
     pending = list(jobs)
     with open_executor(executor, workers, scheduler) as ex:
         while pending:
@@ -273,6 +302,14 @@ def run_suite(suite_path: str | Path, work_dir: str | Path, shared_data: str | P
                 if missing:
                     log.warning("suite job %s skipped: missing %s", job.name, ", ".join(map(str, missing)))
                     continue
+                if resume and not (deps[job.name] & ran) and _finished(work / job.name, keys[job.name]):
+                    log.info("suite job %s: finished before (same content key), skipped", job.name)
+                    done[job.name] = str(work / job.name)
+                    continue
+                if resume and (work / job.name / DONE_MARKER).is_file():  # a finished run of other options
+                    log.info("suite job %s: its options or inputs changed, its old outputs removed", job.name)
+                    for old in (work / job.name, work / f"{job.name}-data"):
+                        shutil.rmtree(old, ignore_errors=True)
                 tasks[job.name] = (job, work / job.name, ctx)
             for name, res in run_tasks(run_job, tasks, executor=ex, progress=progress and len(tasks) > 1,
                                        desc="suite jobs", unit="job"):
@@ -282,6 +319,8 @@ def run_suite(suite_path: str | Path, work_dir: str | Path, shared_data: str | P
                     failures[name] = res
                 else:
                     done[name] = res
+                    ran.add(name)
+                    write_json_atomic(Path(res) / DONE_MARKER, {"key": keys[name], "job": name})
     if failures:
         raise SuiteJobsFailed(failures)
     return [done[n] for n in sorted(done, key=order.__getitem__)]

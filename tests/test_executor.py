@@ -167,6 +167,43 @@ def test_suite_figures_identical_through_dask_and_failures_recorded(tmp_path, da
     assert (tmp_path / "failing/traj/se3/metrics.json").is_file()
 
 
+def test_suite_resume_skips_finished_jobs_and_reruns_what_changed(tmp_path, write_arc_trajectory):
+    """`report --suite --resume`: a second run skips every finished job (same content key); a job whose options
+    changed runs again, and so does a job that reads one that ran again."""
+    from blurbench import suite as S
+
+    write_arc_trajectory(tmp_path / "gt.txt", 40, 0.0, 0)
+    write_arc_trajectory(tmp_path / "est.txt", 40, 0.005, 1)
+    jobs = [{"name": "traj/se3", "kind": "eval", "est": "{shared}/est.txt", "gt": "{shared}/gt.txt",
+             "alignment": "se3", "plots": False},
+            {"name": "synth/pairs", "kind": "synthesize", "seq": "demo",
+             "seq_options": {"width": 48, "height": 32, "num_frames": 3}, "pairs": True, "subframes": 2,
+             "exposure": 1.0, "preview": False},
+            {"name": "study", "kind": "rank", "pairs": ["{work}/synth/pairs-data"], "metrics": ["lapv"],
+             "bootstrap": 10}]
+    sp = tmp_path / "suite.yaml"
+    sp.write_text(yaml.safe_dump({"jobs": jobs}))
+    work = tmp_path / "w"
+    results = {"traj/se3": "metrics.json", "synth/pairs": "metrics.json", "study": "ranking.csv"}
+
+    def stamps():
+        return {n: (work / n / f).stat().st_mtime_ns for n, f in results.items()}
+
+    S.run_suite(sp, work, shared_data=tmp_path, progress=False, resume=True)
+    first = stamps()
+    assert all((work / n / S.DONE_MARKER).is_file() for n in results)
+    S.run_suite(sp, work, shared_data=tmp_path, progress=False, resume=True)
+    assert stamps() == first  # nothing ran again
+    jobs[1]["subframes"] = 3  # the synthesis changes: it and the study that reads it run again, the eval does not
+    sp.write_text(yaml.safe_dump({"jobs": jobs}))
+    S.run_suite(sp, work, shared_data=tmp_path, progress=False, resume=True)
+    again = stamps()
+    assert again["traj/se3"] == first["traj/se3"]
+    assert again["synth/pairs"] != first["synth/pairs"] and again["study"] != first["study"]
+    S.run_suite(sp, work, shared_data=tmp_path, progress=False)  # without --resume every job runs
+    assert all(v != again[k] for k, v in stamps().items())
+
+
 _WRITER = """
 import sys
 from pathlib import Path
