@@ -4,8 +4,8 @@
 # `blurbench bench slam --suite kitchen` (blurbench.slam.bench.kitchen_synth_config), synthesized once per seed into
 # OUT/inputs/ and shared by the configurations: real redkitchen frames 130-439 at 10 Hz (stride 3), 8 ms exposures
 # with bursts of 100 ms ones (10 of every 30 input frames, the burst phase drawn from the seed), Poisson-Gaussian
-# noise, depth integrated over the exposure. About 18 minutes with --workers 2 on 2 cores (inputs 3, jobs 15); rerun
-# the same command to resume.
+# noise, depth integrated over the exposure. Six kitchen SLAM runs and their two inputs; rerun the same command to
+# resume.
 # {shared} is ../shared/data beside the checkout (or --shared-data DIR).
 kind: slam
 data_kind: semi-synthetic
