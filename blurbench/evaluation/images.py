@@ -309,7 +309,7 @@ def _listing(names: Iterable[str], limit: int = 10) -> str:
 
 def evaluate_folders(renders_dir: str | Path, gt_dir: str | Path, exposure_compensation: bool = False,
                      names: Iterable[str] | None = None, *, lpips_net: str = "alex",
-                     device: str | torch.device | None = None) -> dict[str, Any]:
+                     device: str | torch.device | None = None, perceptual: bool = True) -> dict[str, Any]:
     """Evaluate every rendering in ``renders_dir`` against the ground-truth image of the same stem in ``gt_dir``.
 
     Files are PNG/JPG (``.png``, ``.jpg``, ``.jpeg``), matched by stem (``000123.png`` ↔ ``000123.jpg``), read
@@ -326,7 +326,8 @@ def evaluate_folders(renders_dir: str | Path, gt_dir: str | Path, exposure_compe
     "lpips_note", "st_lpips_note", "gt_without_render"}``. Means are plain averages of the per-image values (PSNR:
     of the dB values; ``inf`` if any image is identical); ``mean["lpips"]`` / ``mean["st_lpips"]`` are ``None``
     when LPIPS / ST-LPIPS (AlexNet, :mod:`blurbench.evaluation.stlpips`) is unavailable, and ``lpips_note`` /
-    ``st_lpips_note`` (from :func:`lpips_status` / ``stlpips_status``, checked once) say why.
+    ``st_lpips_note`` (from :func:`lpips_status` / ``stlpips_status``, checked once) say why. ``perceptual=False``
+    skips LPIPS and ST-LPIPS (PSNR and SSIM only).
     """
     renders_dir, gt_dir = Path(renders_dir), Path(gt_dir)
     renders = _by_stem(renders_dir, "renders")
@@ -351,8 +352,8 @@ def evaluate_folders(renders_dir: str | Path, gt_dir: str | Path, exposure_compe
         log.warning("%d ground-truth image(s) in %s have no rendering in %s: %s", len(gt_only), gt_dir, renders_dir,
                     _listing(gt_only))
 
-    lpips_ok, lpips_note = lpips_status(lpips_net)
-    st_ok, st_note = stlpips_status("alex")
+    lpips_ok, lpips_note = lpips_status(lpips_net) if perceptual else (False, "not computed (perceptual=False)")
+    st_ok, st_note = stlpips_status("alex") if perceptual else (False, "not computed (perceptual=False)")
     rows = []
     for n in wanted:
         rp, gp = renders[n], gts[n]

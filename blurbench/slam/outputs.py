@@ -238,7 +238,7 @@ def score_heldout(renders: Path, gt: Path) -> dict[str, Any]:
     from ..evaluation.images import evaluate_folders
 
     fit = evaluate_folders(renders, gt, exposure_compensation=True)
-    raw = evaluate_folders(renders, gt, exposure_compensation=False)
+    raw = evaluate_folders(renders, gt, exposure_compensation=False, perceptual=False)  # its PSNR / SSIM only
     return {"count": fit["count"], "psnr_db": fit["mean"].get("psnr_db"), "ssim": fit["mean"].get("ssim"),
             "lpips": fit["mean"].get("lpips"), "st_lpips": fit["mean"].get("st_lpips"),
             "st_lpips_note": fit.get("st_lpips_note"), "psnr_raw_db": raw["mean"].get("psnr_db"),
