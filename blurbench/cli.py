@@ -430,6 +430,11 @@ def cmd_weights_list(args: argparse.Namespace) -> int:
 def cmd_weights_verify(args: argparse.Namespace) -> int:
     import skimage.data
 
+    if args.name == "learned":  # the shipped learned deblurrer (no metric has this name)
+        from .slam.deblur import verify_learned_deblurrer
+
+        print(verify_learned_deblurrer(skimage.data.astronaut()))
+        return 0
     from .metrics import create_metric
 
     m = create_metric(args.name)
@@ -452,6 +457,31 @@ def cmd_score(args: argparse.Namespace) -> int:
         print("undefined or failed (image count, reasons in the errors column): " +
               ", ".join(f"{m} {n}" for m, n in sorted(fails.items())))
     return 0
+
+
+def cmd_deblur(args: argparse.Namespace) -> int:
+    if args.list_methods:
+        from .slam.deblur import list_deblurrers
+
+        for spec in list_deblurrers():
+            print(f"{spec.name:<16} {'non-blind (needs a blur field)' if spec.needs_field else 'blind':<31} "
+                  f"{spec.description}")
+        return 0
+    if args.inp is None or args.out is None:
+        raise BlurbenchError("deblur needs IN and OUT (or --list-methods)")
+    from .slam.deblur_apply import deblur_path
+
+    res = deblur_path(args.inp, args.out, method=args.method, model=args.model, options=parse_set_pairs(args.set),
+                      motion_px=args.motion_px, angle_deg=args.angle_deg, n_samples=args.samples,
+                      oracle=not args.no_oracle, fmt=args.fmt, device=args.device, resume=args.resume,
+                      overwrite=args.overwrite, progress=not args.quiet, **_executor_kwargs(args))
+    ms = f", {1000 * res.seconds_per_image:.0f} ms per image" if res.seconds_per_image is not None else ""
+    print(f"deblurred {res.written} images ({res.kind}" + (f", {res.layout} layout" if res.layout else "") +
+          f") with {res.method} into {res.out}{ms}" + (f"; {res.skipped} done before" if res.skipped else ""))
+    print(f"blur field: {res.field}")
+    for src, why in res.failed:
+        print(f"failed: {src}: {why}", file=sys.stderr)
+    return 1 if res.failed else 0
 
 
 def cmd_rank_metrics(args: argparse.Namespace) -> int:
@@ -540,6 +570,25 @@ def cmd_bench_slam(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_deblur(args: argparse.Namespace) -> int:
+    from .slam.deblur_bench import bench_deblur, format_markdown, parse_models, parse_range
+
+    models = parse_models(args.model)
+    seeds, kitchen_frames, demo_max = args.seeds, args.kitchen_frames, None
+    if args.quick:  # a smoke run: one seed, a few frames, nothing written unless --out is given
+        seeds, kitchen_frames, demo_max = 1, kitchen_frames or 12, 6
+    payload = bench_deblur(models=models, seeds=seeds, shared_data=args.shared_data, work=args.work,
+                           kitchen_frames=kitchen_frames, demo_frames=parse_range(args.demo_frames),
+                           demo=not args.no_demo, demo_max_frames=demo_max, gopro=not args.no_gopro,
+                           trackers=tuple(t.strip() for t in args.trackers.split(",") if t.strip()),
+                           min_blur_px=args.min_blur_px, threads=args.threads,
+                           device=args.device, out_dir=args.out,
+                           write=not args.no_write and (not args.quick or args.out is not None),
+                           progress=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)))
+    print(format_markdown(payload))
+    return 0
+
+
 def cmd_bench_score(args: argparse.Namespace) -> int:
     from .bench import bench_score
 
@@ -605,6 +654,30 @@ def cmd_train_detector(args: argparse.Namespace) -> int:
           + (f"; shipped to {res['shipped']}" if res.get("shipped") else ""))
     if args.evaluate:
         print((Path(args.out) / "heldout.md").read_text())
+    return 0
+
+
+def cmd_train_deblur(args: argparse.Namespace) -> int:
+    from .learn.deblur_data import DeblurData
+    from .learn.deblur_train import DeblurTrainConfig, train_deblur
+
+    data = DeblurData(shared=args.shared_data, stride=args.stride, demo=not args.no_demo, demo_stride=args.demo_stride,
+                      max_pairs=args.max_pairs, seed=args.data_seed, workers=args.workers)
+    cfg = DeblurTrainConfig(target=args.target, steps=args.steps, batch=args.batch, crop=args.crop, lr=args.lr,
+                            width=args.width, val_every=args.val_every, checkpoint_every=args.checkpoint_every,
+                            max_minutes=args.max_minutes, seed=args.seed, device=args.device, threads=args.threads)
+    res = train_deblur(data, cfg, args.out, data_dir=args.data, resume=args.resume, progress=not args.quiet,
+                       ship=args.ship, export_only=args.export_only)
+    v = res["validation"]
+    print(f"target {res['target']}: {res['parameters']} parameters, {res['steps']} steps ({res['stopped']}, "
+          f"{res['seconds']:.0f} s) on {res['pairs']['train']} pairs; validation PSNR {v['psnr']:.2f} dB vs the blurred "
+          f"input's {v['psnr_input']:.2f} dB (step {v['step']}; vs mid-exposure {v['psnr_mid']:.2f} / "
+          f"{v['psnr_input_mid']:.2f} dB); onnxruntime {res['timing']['ms_1_thread']:.0f} ms (1 thread), "
+          f"{res['timing']['ms_2_threads']:.0f} ms (2 threads) per 320x240 frame; ONNX vs torch "
+          f"{res['onnx_vs_torch']:.1e}")
+    print(f"wrote {res['onnx']} (+ .json, sha256 {res['sha256'][:16]}...), curves.png, training.json, "
+          f"data_manifest.json" + (f"; shipped to {res['shipped']} (the learned deblurrer's default)"
+                                   if res.get("shipped") else ""))
     return 0
 
 
@@ -740,8 +813,11 @@ def build_parser() -> argparse.ArgumentParser:
     wtsub = wt.add_subparsers(dest="weights_command", metavar="ACTION", required=True)
     wtsub.add_parser("list", help="every deep metric, its backend, where its weights go, ready or why not"
                      ).set_defaults(func=cmd_weights_list)
-    wv = wtsub.add_parser("verify", help="build one metric and score a test photograph (exit 1 with the reason if not)")
-    wv.add_argument("name", metavar="METRIC")
+    wv = wtsub.add_parser("verify", help="build one metric and score a test photograph (exit 1 with the reason if not); "
+                                         "`verify learned`: the shipped learned deblurrer's SHA-256 and one "
+                                         "deblurred photograph")
+    wv.add_argument("name", metavar="METRIC", help="a metric name (see `blurbench metrics list`), or learned (the "
+                                                   "shipped deblurrer, blurbench/data/models/deblur_mid.onnx)")
     wv.set_defaults(func=cmd_weights_verify)
 
     sc = sub.add_parser("score", help="score images, folders or sequences with no-reference metrics into a table")
@@ -754,6 +830,47 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--no-cache", action="store_true",
                     help="do not read or write the score cache (default: ~/.cache/blurbench/scores.sqlite)")
     sc.set_defaults(func=cmd_score)
+
+    db = sub.add_parser("deblur", help="apply a registered deblurrer to an image, a folder of images or a sequence "
+                                       "(a sequence keeps its layout)",
+                        description="Deblur in linear light and write 8-bit sRGB. A sequence keeps its layout: its "
+                                    "colour images are replaced, every other file (depth, poses, lists, sharp/) is "
+                                    "copied, so `blurbench slam` and `eval` read OUT. Non-blind methods "
+                                    "(richardson_lucy, wiener) need a blur field: a synthesize output's recorded "
+                                    "exposure (the oracle field: ground-truth poses + depth) or --motion-px/--angle-deg. "
+                                    "An unreadable image is reported with its path, the others are written.")
+    _add_common(db)
+    db.add_argument("inp", nargs="?", metavar="IN", help="an image file, a folder of images, or a sequence (any "
+                                                         "layout `blurbench datasets info` reads, or a name)")
+    db.add_argument("out", nargs="?", metavar="OUT", help="output image file or folder (refused if it exists and is "
+                                                          "not empty, unless --resume or --overwrite)")
+    db.add_argument("--method", default="richardson_lucy", metavar="NAME",
+                    help="registered deblurrer (learned, richardson_lucy alias rl-tv, wiener, onnx, none; "
+                         "--list-methods prints them; default: richardson_lucy)")
+    db.add_argument("--model", default=None, metavar="FILE", help="model file for learned / onnx (an .onnx network)")
+    db.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="a deblurrer option, e.g. iterations=30 or multiple_of=16 (repeatable; names as in "
+                         "`blurbench slam --list-options`, frontend.<method>.*)")
+    db.add_argument("--motion-px", type=float, default=None, metavar="L",
+                    help="non-blind methods: a uniform linear blur of L pixels over the exposure (wins over the "
+                         "oracle field)")
+    db.add_argument("--angle-deg", type=float, default=0.0, metavar="A",
+                    help="direction of --motion-px in degrees, 0 = along +x, image y down (default: 0)")
+    db.add_argument("--samples", type=int, default=None, metavar="S",
+                    help="sub-instants of the blur field (default: the synthesis' own from manifest.json, else about "
+                         "one per pixel of blur path)")
+    db.add_argument("--no-oracle", action="store_true",
+                    help="do not use the input's recorded exposure poses (then a non-blind method needs --motion-px)")
+    db.add_argument("--format", dest="fmt", default=None, metavar="FMT",
+                    help="force a sequence reader instead of detecting the layout (tum, 7scenes, ...)")
+    db.add_argument("--device", default="cpu", help="torch device of the torch deblurrers (default: cpu)")
+    db.add_argument("--resume", action="store_true",
+                    help="finish an interrupted run into OUT (same options): images already written are kept")
+    db.add_argument("--overwrite", action="store_true",
+                    help="replace an OUT that blurbench deblur wrote before (any other non-empty OUT is refused)")
+    db.add_argument("--list-methods", action="store_true", help="print the registered deblurrers and exit")
+    _add_executor_options(db, "images")
+    db.set_defaults(func=cmd_deblur)
 
     rk = sub.add_parser("rank-metrics", help="rank metrics by the paper's consistency score on sharp/blurry pairs and "
                                             "write detector.json")
@@ -958,6 +1075,48 @@ def build_parser() -> argparse.ArgumentParser:
     bsl.add_argument("--quick", action="store_true",
                      help="smoke run: 1 seed, 30 frames, rows default/off/opencv; writes no artefact")
     bsl.set_defaults(func=cmd_bench_slam)
+    bdb = bsub.add_parser("deblur", help="deblurrers on held-out blurred frames (PSNR / SSIM / ST-LPIPS, time per "
+                                         "frame) and chained odometry on their output (writes reports/bench/deblur.json)",
+                          description="(a) Quality against the mid-exposure ground truth on the kitchen suite's "
+                                      "blurred frames (7-Scenes 130-439), the GoPro pair(s) and held-out demo frames, "
+                                      "for none, wiener, richardson_lucy (given the oracle blur field: ground-truth "
+                                      "exposure poses + depth) and each --model; time per 320x240 frame. (b) The "
+                                      "3D-consistency experiment: chained RGB-D odometry (default and RGB-weighted "
+                                      "tracker, OpenCV) on the blurred kitchen frames vs the same frames deblurred, "
+                                      "SE(3) ATE against the mid-exposure poses, mean +- spread over seeds.")
+    _add_common(bdb)
+    bdb.add_argument("--model", action="append", default=None, metavar="NAME=FILE",
+                     help="a deblurring network to benchmark as row NAME (repeatable, e.g. --model mid=A.onnx "
+                          "--model random=B.onnx --model nearest=C.onnx; default: the registered learned deblurrer, "
+                          "when there is one)")
+    bdb.add_argument("--seeds", type=int, default=3, help="synthesis seeds of the kitchen and demo inputs (default: 3)")
+    bdb.add_argument("--kitchen-frames", type=int, default=None,
+                     help="kitchen: output frames (default: 103, real frames 130-439 at stride 3)")
+    bdb.add_argument("--demo-frames", default=None, metavar="A:B",
+                     help="demo: the held-out frame range, 30 Hz indices along the whole path, B exclusive "
+                          "(default: the last third of the path)")
+    bdb.add_argument("--no-demo", action="store_true", help="leave the demo frames out")
+    bdb.add_argument("--no-gopro", action="store_true", help="leave the GoPro pair(s) out")
+    bdb.add_argument("--trackers", default="default,rgb-weighted,opencv", metavar="A,B,...",
+                     help="odometry rows of the consistency experiment: default (the project's tracker), rgb-weighted "
+                          "(depth weight 0.05), opencv (cv2.Odometry RGB-D) (default: all three)")
+    bdb.add_argument("--min-blur-px", type=float, default=1.0, metavar="PX",
+                     help="quality: only frames whose recorded mean blur path at 320x240 is at least PX pixels "
+                          "(default: 1)")
+    bdb.add_argument("--shared-data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
+                     metavar="DIR", help="folder holding 7scenes_redkitchen/ and gopro_pairs/ (default: ../shared/data "
+                                         "beside the checkout)")
+    bdb.add_argument("--work", default="out/bench-slam", metavar="DIR",
+                     help="where the synthesized inputs (shared with bench slam by default) and each method's "
+                          "results (DIR/deblur-runs, reused on a rerun) are kept (default: out/bench-slam)")
+    bdb.add_argument("--out", default=None, metavar="DIR", help="where deblur.json/.md/.png go (default: reports/bench)")
+    bdb.add_argument("--threads", type=int, default=2, help="torch threads (default: 2)")
+    bdb.add_argument("--device", default="cpu",
+                     help="torch device of the torch deblurrers and the tracker, e.g. cuda (default: cpu)")
+    bdb.add_argument("--no-write", action="store_true", help="print only; write no artefact")
+    bdb.add_argument("--quick", action="store_true",
+                     help="smoke run: 1 seed, 12 kitchen frames, 6 demo frames; writes no artefact unless --out")
+    bdb.set_defaults(func=cmd_bench_deblur)
     bm = bsub.add_parser("metrics", help="time per metric and for the whole offline panel on a 640x480 photograph, "
                                          "beside the reference implementations")
     bm.add_argument("--repeats", type=int, default=3, help="timed runs per metric; the best is reported (default: 3)")
@@ -985,7 +1144,8 @@ def build_parser() -> argparse.ArgumentParser:
     bsc.add_argument("--no-write", action="store_true", help="print only; write no artefact")
     bsc.set_defaults(func=cmd_bench_score)
 
-    tr = sub.add_parser("train", help="train models here from blurbench's own synthesis (the learned blur detector)")
+    tr = sub.add_parser("train", help="train models here from blurbench's own synthesis (the learned blur detector, "
+                                      "the learned deblurrer)")
     trsub = tr.add_subparsers(dest="train_command", metavar="MODEL", required=True)
     td = trsub.add_parser("detector", help="train the learned blur detector (a small CNN) on graded pairs from the "
                                            "training sources, export it to ONNX (+ sidecar), optionally ship and judge "
@@ -1042,6 +1202,63 @@ def build_parser() -> argparse.ArgumentParser:
     td.add_argument("--model", default=None, metavar="FILE.onnx",
                     help="with --evaluate-only: the exported model to judge (its sidecar beside it; default: shipped)")
     td.set_defaults(func=cmd_train_detector)
+
+    tdb = trsub.add_parser("deblur", help="train the learned deblurrer (a small NAFNet-style U-Net) on synthesized "
+                                          "blurry/sharp pairs from the training frames, export it to ONNX (+ sidecar), "
+                                          "optionally ship it as the `learned` deblurrer's default",
+                           description="Synthesize graded blurry pairs (blur paths 1-16 px at 320x240, motion and "
+                                       "motion+defocus, Poisson-Gaussian noise on the blurred image) from the 7-Scenes "
+                                       "frames 0-119 and 440-499 (re-projection sub-frames) and demo frames 0-399 "
+                                       "(exact sub-frames) only, train a residual U-Net on random crops against the "
+                                       "chosen target, validate on held-back frames of those ranges, and write "
+                                       "OUT/deblur_<target>.onnx + .json (SHA-256, data manifest digest, validation "
+                                       "PSNR, onnxruntime timing), curves.png, training.json and data_manifest.json. "
+                                       "--ship (target mid only) copies the model into the package.")
+    _add_common(tdb)
+    tdb.add_argument("--out", default="out/train-deblur", metavar="DIR",
+                     help="output folder (default: out/train-deblur; rerun with --resume to continue)")
+    tdb.add_argument("--target", default="mid", choices=("mid", "random", "nearest"),
+                     help="training target: mid (the mid-exposure latent, the paper's constraint), random (a random "
+                          "sub-frame of the exposure), nearest (the captured frame nearest to mid-exposure) "
+                          "(default: mid)")
+    tdb.add_argument("--data", default=None, metavar="DIR",
+                     help="folder of the synthesized training sets, built there when missing and reused (share it "
+                          "between runs of different --target; default: OUT/data)")
+    tdb.add_argument("--shared-data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
+                     metavar="DIR", help="folder holding 7scenes_redkitchen/ (default: ../shared/data beside the "
+                                         "checkout)")
+    tdb.add_argument("--steps", type=int, default=2000, help="optimiser steps in all (default: 2000)")
+    tdb.add_argument("--max-minutes", type=float, default=None, metavar="M",
+                     help="stop training after M minutes of wall time, then export the best weights (default: no "
+                          "limit)")
+    tdb.add_argument("--batch", type=int, default=8, help="crops per step (default: 8)")
+    tdb.add_argument("--crop", type=int, default=64, help="square random-crop side in pixels, a multiple of 16 "
+                                                          "(default: 64)")
+    tdb.add_argument("--lr", type=float, default=1e-3, help="peak AdamW learning rate (default: 0.001)")
+    tdb.add_argument("--width", type=int, default=24, help="the network's channels at its first level (default: 24)")
+    tdb.add_argument("--val-every", type=int, default=250, help="validate every N steps (default: 250)")
+    tdb.add_argument("--checkpoint-every", type=int, default=250,
+                     help="write checkpoint.pt every N steps (default: 250)")
+    tdb.add_argument("--seed", type=int, default=0, help="training seed: initial weights and crops (default: 0)")
+    tdb.add_argument("--data-seed", type=int, default=0, help="synthesis seed of the training pairs (default: 0)")
+    tdb.add_argument("--stride", type=int, default=2,
+                     help="every N-th 7-Scenes training frame becomes a pair (default: 2)")
+    tdb.add_argument("--demo-stride", type=int, default=8,
+                     help="every N-th demo training frame becomes a pair (default: 8)")
+    tdb.add_argument("--no-demo", action="store_true", help="leave the demo scene out of the training sources")
+    tdb.add_argument("--max-pairs", type=int, default=None, metavar="N",
+                     help="at most N pairs per synthesized set (a small trial run; default: all)")
+    tdb.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
+                     help="torch device: auto (CUDA when present), cpu, cuda (default: auto)")
+    tdb.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    tdb.add_argument("--workers", type=int, default=1, help="synthesis worker processes (default: 1)")
+    tdb.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt (same settings and data)")
+    tdb.add_argument("--export-only", action="store_true",
+                     help="no training: export the best weights of OUT/checkpoint.pt again (with --ship: and ship)")
+    tdb.add_argument("--ship", action="store_true",
+                     help="copy the exported model into the package (blurbench/data/models/deblur_mid.onnx + .json), "
+                          "the learned deblurrer's default (target mid only)")
+    tdb.set_defaults(func=cmd_train_deblur)
     return p
 
 

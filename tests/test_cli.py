@@ -213,7 +213,7 @@ def test_parser_lists_only_working_commands():
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")
     assert set(sub.choices) == {"synthesize", "eval", "report", "metrics", "weights", "score", "rank-metrics", "datasets",
-                                "export", "bench", "slam", "sweep", "train"}
+                                "export", "bench", "slam", "sweep", "train", "deblur"}
 
 
 def test_datasets_export_real_7scenes_to_tum(tmp_path, shared_data, capsys):

@@ -53,3 +53,19 @@ def test_the_installed_versions_meet_the_floors():
 
     for name, floor in _floors().items():
         assert _release(version(name)) >= _release(floor), f"{name} {version(name)} is below the floor {floor}"
+
+
+def test_the_shipped_models_are_package_data():
+    """The shipped ONNX models and their sidecars go into the wheel: setuptools globs the package-data patterns
+    (recursively) in the package folder, and git does not ignore the files (so a clean clone has them)."""
+    import glob
+    import subprocess
+
+    patterns = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["blurbench"]
+    matched = {p for pat in patterns for p in glob.glob(pat, root_dir=ROOT / "blurbench", recursive=True)}
+    for rel in ("data/models/deblur_mid.onnx", "data/models/deblur_mid.json", "data/models/detector_cnn.onnx",
+                "data/models/detector_cnn.json"):
+        assert (ROOT / "blurbench" / rel).is_file(), rel
+        assert rel in matched, f"{rel} is not matched by the package-data patterns {patterns}"
+        ignored = subprocess.run(["git", "-C", str(ROOT), "check-ignore", "-q", f"blurbench/{rel}"])
+        assert ignored.returncode == 1, f"blurbench/{rel} is git-ignored"

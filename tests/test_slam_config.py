@@ -71,8 +71,8 @@ def test_every_frontend_option_is_listed_and_reachable_by_set():
     keys = {o.key for o in opts}
     expected = {"frontend." + f.name for f in dataclasses.fields(FrontendConfig)
                 if not dataclasses.is_dataclass(f.type if isinstance(f.type, type) else None)
-                and f.name not in ("richardson_lucy", "wiener", "onnx")}
-    for sec in ("richardson_lucy", "wiener", "onnx"):
+                and f.name not in ("richardson_lucy", "wiener", "onnx", "learned")}
+    for sec in ("richardson_lucy", "wiener", "onnx", "learned"):
         expected |= {f"frontend.{sec}.{f.name}" for f in dataclasses.fields(FrontendConfig.deblurrer_section_types()[sec])}
     assert keys == expected
     for name in ("relative_percentile", "relative_warmup", "fail_fraction", "fail_score", "max_laplacian_ratio",
@@ -82,7 +82,7 @@ def test_every_frontend_option_is_listed_and_reachable_by_set():
     for o in opts:
         assert o.help, o.key
         section = o.key.split(".")[1]
-        base = {"deblurrer": section} if section in ("wiener", "onnx") else {}
+        base = {"deblurrer": section} if section in ("wiener", "onnx", "learned") else {}
         if section == "onnx" and o.key != "frontend.onnx.path":
             base["frontend.onnx.path"] = "m.onnx"
         value = _changed(o)
@@ -169,7 +169,7 @@ def test_registered_deblurrers_declare_the_sections_options():
             # the options are the factory's keywords
             if spec.name != "onnx":
                 D.create_deblurrer(spec.name, **dataclasses.asdict(spec.options()))
-    assert set(sections) == {"richardson_lucy", "wiener", "onnx"}
+    assert set(sections) == {"richardson_lucy", "wiener", "onnx", "learned"}
 
 
 def test_repository_configs_still_build():

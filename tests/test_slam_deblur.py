@@ -253,7 +253,7 @@ def test_wiener_deconvolve_rejects_bad_kernels():
 
 
 def test_registry_and_typos():
-    assert {s.name for s in D.list_deblurrers()} == {"richardson_lucy", "wiener", "onnx", "none"}
+    assert {s.name for s in D.list_deblurrers()} == {"richardson_lucy", "wiener", "onnx", "learned", "none"}
     assert isinstance(D.create_deblurrer(), D.RichardsonLucyDeblurrer)
     assert isinstance(D.create_deblurrer("none"), D.Deblurrer)
     with pytest.raises(ConfigError, match="did you mean richardson_lucy"):

@@ -75,28 +75,6 @@ def test_pose_correction_moves_anchored_gaussians_rigidly():
     assert torch.allclose(R_new, Ct[:3, :3] @ R_old, atol=1e-5)
 
 
-def test_depth_change_follows_eq_update_gaussian():
-    """A keyframe's depth scaled by 1.5 moves its Gaussians along the rays to 1.5x the distance (Eq.
-    update_gaussian), and their projections stay put."""
-    rgb, depth, K = _plane_frame()
-    T_wc = make_T(rotation_exp(np.array([0.0, 0.2, 0.0])), np.array([1.0, 0.5, -0.2]))
-    m = GaussianMap()
-    m.add_from_rgbd(rgb, depth, K, torch.as_tensor(T_wc), 3, None, GrowthConfig(stride=8))
-    d_old = m.anchored_depths(3, T_wc)
-    uv_before = _project(m.means, T_wc, K)
-    m.apply_depth_change(3, T_wc[:3, 3], d_old, 1.5 * d_old)
-    assert torch.allclose(m.anchored_depths(3, T_wc), 3.0 * torch.ones_like(d_old), atol=1e-4)
-    assert torch.allclose(_project(m.means, T_wc, K), uv_before, atol=1e-3)
-    with pytest.raises(ValueError):
-        m.apply_depth_change(3, T_wc[:3, 3], d_old[:2], d_old[:2])
-
-
-def _project(means, T_wc, K):
-    T_cw = torch.as_tensor(invert_T(T_wc), dtype=torch.float32)
-    p = means @ T_cw[:3, :3].T + T_cw[:3, 3]
-    return torch.stack([K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]], -1)
-
-
 def test_quaternion_product_matches_rotation_product():
     from blurbench.raster.reference import quat_to_rotmat_wxyz
 

@@ -71,7 +71,8 @@ class TrainData:
 @dataclass(frozen=True)
 class PairSet:
     """One synthesized set: ``name`` (folder), ``split`` (train | val), ``source`` (7-Scenes folder or ``demo``),
-    ``frames`` ``[start, stop)`` of the source, ``stride``, ``seed``, ``focus_m``."""
+    ``frames`` ``[start, stop)`` of the source, ``stride``, ``seed``, ``focus_m``, ``scale`` (source pixels per
+    pixel of the size the set is used at: 1 for the detector; the deblurrer shrinks 7-Scenes by 2)."""
 
     name: str
     split: str
@@ -80,6 +81,7 @@ class PairSet:
     stride: int
     seed: int
     focus_m: float
+    scale: float = 1.0
 
 
 def _split(lo: int, hi: int, val_fraction: float) -> tuple[tuple[int, int], tuple[int, int]]:
@@ -148,6 +150,16 @@ def files_digest(paths: list[Path], root: Path | None = None) -> tuple[str, list
     rows.sort()
     h = hashlib.sha256("".join(f"{n}  {d}\n" for n, d in rows).encode()).hexdigest()
     return h, rows
+
+
+def manifest_digest(manifest: dict[str, Any]) -> str:
+    """SHA-256 of what defines a training set (the sets, their file digests, the data settings): the ``data_key``
+    a checkpoint must match and the ``digest`` a sidecar records (the detector's and the deblurrer's manifests)."""
+    import json
+
+    key = {"data": manifest["data"], "sets": [{k: s[k] for k in ("name", "source", "frames", "stride", "seed",
+                                                                 "pairs", "files_sha256")} for s in manifest["sets"]]}
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
 
 
 def blurbench_commit() -> str:

@@ -11,25 +11,16 @@ polarity, training manifest summary, configuration, validation figures, timing, 
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from ..io import write_json_atomic
-from .data import TrainData, build, check_manifest, plan
+from .data import TrainData, build, check_manifest, manifest_digest, plan
+from .loop import jsonable as _jsonable, training_record
 from .train import TrainConfig, load_pair_arrays, plot_curves, train_on_pairs
 
 log = logging.getLogger(__name__)
-
-
-def manifest_digest(manifest: dict[str, Any]) -> str:
-    """SHA-256 of what defines the training data (the sets, their file digests, the data settings)."""
-    key = {"data": manifest["data"], "sets": [{k: s[k] for k in ("name", "source", "frames", "stride", "seed",
-                                                                 "pairs", "files_sha256")} for s in manifest["sets"]]}
-    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
 
 
 def train_detector(data: TrainData, cfg: TrainConfig, out: str | Path, resume: bool = False, progress: bool = True,
@@ -50,16 +41,7 @@ def train_detector(data: TrainData, cfg: TrainConfig, out: str | Path, resume: b
     log.info("training on %d pairs, validating on %d", len(train), len(val))
     res = train_on_pairs(train, val, cfg, out, resume=resume, progress=progress, data_key=digest)
     plot_curves(res, out / "curves.png")
-    summary_sets = [{k: s[k] for k in ("name", "split", "source", "frames", "stride", "seed", "pairs",
-                                       "inputs_sha256", "files_sha256")} for s in manifest["sets"]]
-    info = {"training": {"data": {"sets": summary_sets, "digest": digest, "held_out": manifest["held_out"],
-                                  "settings": manifest["data"], "recipe": manifest["recipe"]},
-                         "config": asdict(cfg), "steps": res.steps, "stopped": res.stopped,
-                         "seconds": round(res.seconds, 1), "device": res.device, "commit": manifest["commit"],
-                         "blurbench": manifest["blurbench"], "torch": _torch_version(),
-                         "pairs": {"train": len(train), "val": len(val)},
-                         "command": "blurbench train detector"},
-            "validation": {"best": _jsonable(res.best), "rows": [_jsonable(v) for v in res.validation]}}
+    info = training_record(manifest, res, {"train": len(train), "val": len(val)}, "blurbench train detector")
     check_images = [p.sharp for p in val[:2]] + [p.blur for p in val[:2]]
     from .export import export_model, ship_model
 
@@ -79,22 +61,6 @@ def train_detector(data: TrainData, cfg: TrainConfig, out: str | Path, resume: b
                                workers=eval_workers or data.workers, progress=progress)
         summary["heldout"] = ev["pooled"]
     return summary
-
-
-def _torch_version() -> str:
-    import torch
-
-    return torch.__version__
-
-
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {k: _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if hasattr(v, "item"):
-        return v.item()
-    return v
 
 
 __all__ = ["train_detector", "manifest_digest", "check_manifest", "TrainData", "TrainConfig"]

@@ -4,13 +4,11 @@ shipping into the package (``blurbench/data/models/``, where :mod:`blurbench.met
 from __future__ import annotations
 
 import shutil
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..errors import DataFormatError
 from ..io import atomic_path, write_json_atomic
 
 MODEL_NAME = "detector_cnn"
@@ -41,16 +39,9 @@ def time_onnx(onnx_path: str | Path, threads: int, size: tuple[int, int] = TIMIN
     threads (after two untimed warm-up runs)."""
     from ..metrics.learned import open_session
 
-    sess = open_session(onnx_path, threads=threads, verify=False)
-    x = np.random.default_rng(0).random((1, 3, size[1], size[0]), dtype=np.float32)
-    for _ in range(2):
-        sess.run(None, {"image": x})
-    ts = []
-    for _ in range(calls):
-        t0 = time.perf_counter()
-        sess.run(None, {"image": x})
-        ts.append(time.perf_counter() - t0)
-    return 1000.0 * float(np.median(ts))
+    from .loop import time_session
+
+    return time_session(open_session(onnx_path, threads=threads, verify=False), "image", size, calls)
 
 
 def export_model(model, out_dir: str | Path, check_images: list[np.ndarray], info: dict[str, Any],
@@ -64,17 +55,13 @@ def export_model(model, out_dir: str | Path, check_images: list[np.ndarray], inf
 
     out = Path(out_dir)
     path = out / f"{name}.onnx"
-    export_onnx(model, path)
-    diff = onnx_vs_torch(model, path, check_images)
-    if not diff <= ONNX_TOLERANCE:
-        raise DataFormatError(path, f"onnxruntime scores differ from torch's by {diff:.3g}",
-                              expected=f"at most {ONNX_TOLERANCE:g}")
-    import os
-    import platform
+    from ..metrics.learned import open_session
+    from .loop import export_checked, onnx_timing
 
-    timing = {"size": list(TIMING_SIZE), "calls": TIMING_CALLS, "statistic": "median",
-              "ms_1_thread": time_onnx(path, 1), "ms_2_threads": time_onnx(path, 2),
-              "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs"}
+    diff = export_checked(model, path, export_onnx, lambda m, p: onnx_vs_torch(m, p, check_images), ONNX_TOLERANCE,
+                          "scores")
+
+    timing = onnx_timing(lambda n: open_session(path, threads=n, verify=False), "image", TIMING_SIZE, TIMING_CALLS)
     meta = {"name": name, "metric": "learned_cnn", "lower_better": False, "size": None, "colour": "srgb",
             "range": [None, None], "min_size": MIN_SIZE,
             "polarity": "higher = sharper (a logit: > 0 the network calls the image sharp)",
@@ -88,17 +75,22 @@ def export_model(model, out_dir: str | Path, check_images: list[np.ndarray], inf
     return path, meta
 
 
-def ship_model(onnx_path: str | Path, dest_dir: str | Path | None = None) -> Path:
-    """Copy an exported model and its sidecar into the package (``blurbench/data/models/``), each atomically;
-    the sidecar's SHA-256 must match the file first."""
+def ship_model(onnx_path: str | Path, dest_dir: str | Path | None = None, target: str | Path | None = None,
+               verify=None) -> Path:
+    """Copy an exported model and its sidecar into the package, each atomically; the sidecar's SHA-256 must match
+    the file first (``verify(path)``, default :func:`blurbench.metrics.learned.verify_model`) and again after.
+    ``target``: the shipped file (default: the learned detector's ``blurbench/data/models/detector_cnn.onnx``);
+    ``dest_dir``: another folder for it (tests)."""
     from ..metrics.learned import MODEL_FILE, verify_model
 
+    check = verify or verify_model
     src = Path(onnx_path)
-    verify_model(src)
-    dest = Path(dest_dir) if dest_dir is not None else MODEL_FILE.parent
-    target = dest / MODEL_FILE.name
+    check(src)
+    shipped = Path(target) if target is not None else MODEL_FILE
+    dest = Path(dest_dir) if dest_dir is not None else shipped.parent
+    target = dest / shipped.name
     for a, b in ((src, target), (src.with_suffix(".json"), target.with_suffix(".json"))):
         with atomic_path(b) as tmp:
             shutil.copyfile(a, tmp)
-    verify_model(target)
+    check(target)
     return target

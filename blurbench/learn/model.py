@@ -53,13 +53,7 @@ def parameter_count(model: nn.Module) -> int:
 
 def export_onnx(model: SharpnessNet, path, opset: int = 17) -> None:
     """Write ``model`` as ONNX (input ``image [1, 3, H, W]``, output ``score [1]``; height and width dynamic),
-    atomically, with the TorchScript exporter (no onnxscript needed)."""
-    from ..io import atomic_path
+    atomically, with the TorchScript exporter (no onnxscript needed): :func:`blurbench.learn.loop.export_onnx`."""
+    from .loop import export_onnx as _export
 
-    import warnings
-
-    model = model.eval().to("cpu")
-    with atomic_path(path) as tmp, torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter is deprecated, still exact
-        torch.onnx.export(model, torch.rand(1, 3, 64, 64), str(tmp), input_names=["image"], output_names=["score"],
-                          dynamic_axes={"image": {2: "height", 3: "width"}}, opset_version=opset, dynamo=False)
+    _export(model, path, torch.rand(1, 3, 64, 64), "image", "score", {}, opset=opset)

@@ -13,20 +13,19 @@ accuracy and the best balanced accuracy; the exported weights are those of the b
 from __future__ import annotations
 
 import logging
-import math
-import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ..errors import ConfigError, DataMissingError
-from ..io import atomic_path
+from .loop import CHECKPOINT, TrainResult, plot_curves as _plot_curves, resolve_device, run_training, warmup_cosine
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT = "checkpoint.pt"
+__all__ = ["CHECKPOINT", "PairArrays", "TrainConfig", "TrainResult", "learning_rate", "load_pair_arrays", "pair_loss",
+           "plot_curves", "resolve_device", "sample_batch", "score_images", "train_on_pairs", "validate"]
 
 
 @dataclass
@@ -92,24 +91,10 @@ def load_pair_arrays(folder: str | Path, source: str | None = None) -> list[Pair
                        p.name) for p in load_pairs(folder)]
 
 
-def resolve_device(name: str) -> str:
-    import torch
-
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"--device {name}: torch sees no CUDA device here (torch {torch.__version__})")
-    if name != "cpu" and not name.startswith("cuda"):
-        raise ConfigError(f"--device {name!r}: expected auto, cpu or cuda[:N]")
-    return name
-
-
 def learning_rate(cfg: TrainConfig, step: int) -> float:
-    """The learning rate of optimiser step ``step`` (0-based): linear warm-up, then cosine to 5 %."""
-    if step < cfg.warmup:
-        return cfg.lr * (step + 1) / cfg.warmup
-    t = min(1.0, (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup))
-    return cfg.lr * (0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * t)))
+    """The learning rate of optimiser step ``step`` (0-based): linear warm-up, then cosine to 5 %
+    (:func:`blurbench.learn.loop.warmup_cosine`)."""
+    return warmup_cosine(cfg.lr, cfg.warmup, cfg.steps, step)
 
 
 def sample_batch(pairs: list[PairArrays], rng: np.random.Generator, batch: int, crop: int, min_scale: float = 1.0
@@ -181,23 +166,6 @@ def validate(model, pairs: list[PairArrays], device: str) -> dict[str, Any]:
             "sharp": len(s), "blurry": len(b)}
 
 
-@dataclass
-class TrainResult:
-    """``model`` (best validation AUC weights, on the CPU), ``history`` (``{"step", "loss", "rank", "cls"}`` every
-    ``log_every`` steps), ``validation`` (``{"step", ...figures}``), ``best`` (the best row), ``steps`` done,
-    ``stopped`` (``steps`` | ``max_minutes``), ``seconds`` of training in this invocation, ``device``."""
-
-    model: Any
-    history: list[dict[str, float]]
-    validation: list[dict[str, Any]]
-    best: dict[str, Any]
-    steps: int
-    stopped: str
-    seconds: float
-    device: str
-    config: dict[str, Any] = field(default_factory=dict)
-
-
 def _checkpoint_key(cfg: TrainConfig) -> dict[str, Any]:
     """The settings a resumed run must share with the checkpoint (the others may change: steps, max_minutes,
     val/checkpoint cadence, device, threads)."""
@@ -212,7 +180,6 @@ def train_on_pairs(train: list[PairArrays], val: list[PairArrays], cfg: TrainCon
     the training data (the manifest digest) a checkpoint must match."""
     import torch
 
-    from ..progress import progress_counter
     from .model import SharpnessNet
 
     if not train:
@@ -226,117 +193,32 @@ def train_on_pairs(train: list[PairArrays], val: list[PairArrays], cfg: TrainCon
     model = SharpnessNet().to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
-    step = 0
-    history: list[dict[str, float]] = []
-    vals: list[dict[str, Any]] = []
-    best: dict[str, Any] = {}
-    best_state = None
-    ckpt = Path(out) / CHECKPOINT if out is not None else None
-    if resume and ckpt is not None and ckpt.is_file():
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
-        if state["key"] != _checkpoint_key(cfg) or state["data_key"] != data_key:
-            raise ConfigError(f"{ckpt}: made with other settings or data ({state['key']}, data {state['data_key']}) "
-                              f"than this run ({_checkpoint_key(cfg)}, data {data_key}); use another --out or drop "
-                              "--resume")
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        rng.bit_generator.state = state["np_rng"]
-        torch.set_rng_state(state["torch_rng"])
-        step, history, vals, best, best_state = (state["step"], state["history"], state["validation"], state["best"],
-                                                 state["best_state"])
-        log.info("resuming from %s at step %d", ckpt, step)
 
-    def save() -> None:
-        if ckpt is None:
-            return
-        state = {"key": _checkpoint_key(cfg), "data_key": data_key, "step": step, "model": model.state_dict(),
-                 "optimizer": opt.state_dict(), "np_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-                 "history": history, "validation": vals, "best": best, "best_state": best_state}
-        with atomic_path(ckpt) as tmp:
-            torch.save(state, tmp)
+    def step_fn(net, gen: np.random.Generator) -> dict[str, Any]:
+        s_np, b_np = sample_batch(train, gen, cfg.batch, cfg.crop, cfg.min_scale)
+        scores = net(torch.from_numpy(np.concatenate([s_np, b_np])).to(device))
+        loss, rank, cls = pair_loss(scores[:cfg.batch], scores[cfg.batch:], cfg.cls_weight)
+        return {"loss": loss, "rank": rank, "cls": cls}
 
-    def run_validation() -> None:
-        nonlocal best, best_state
-        v = {"step": step, **validate(model, val, device)}
-        vals.append(v)
-        log.info("step %d: validation AUC %.4f, pair accuracy %.1f %%", step, v["auc"], v["pair_accuracy"])
-        if not best or v["auc"] >= best["auc"]:
-            best = v
-            best_state = {k: t.detach().to("cpu").clone() for k, t in model.state_dict().items()}
+    res = run_training(model, opt, rng, steps=cfg.steps, lr_at=lambda k: learning_rate(cfg, k), step_fn=step_fn,
+                       validate_fn=lambda net: validate(net, val, device), metric="auc",
+                       describe=lambda v: f"validation AUC {v['auc']:.4f}, pair accuracy {v['pair_accuracy']:.1f} %",
+                       key=_checkpoint_key(cfg), data_key=data_key, out=out, resume=resume, progress=progress,
+                       desc="train detector", log_every=cfg.log_every, val_every=cfg.val_every,
+                       checkpoint_every=cfg.checkpoint_every, max_minutes=cfg.max_minutes,
+                       finish=lambda state: _with_weights(SharpnessNet(), state), device=device, config=asdict(cfg))
+    return res
 
-    t0 = time.monotonic()
-    deadline = t0 + 60.0 * cfg.max_minutes if cfg.max_minutes else math.inf
-    stopped = "steps"
-    model.train()
-    acc = np.zeros(3)
-    n_acc = 0
-    bar = progress_counter(cfg.steps, desc="train detector", unit="step", enabled=progress)
-    bar.update(step)
-    try:
-        while step < cfg.steps:
-            if time.monotonic() > deadline:
-                stopped = "max_minutes"
-                break
-            for g in opt.param_groups:
-                g["lr"] = learning_rate(cfg, step)
-            s_np, b_np = sample_batch(train, rng, cfg.batch, cfg.crop, cfg.min_scale)
-            x = torch.from_numpy(np.concatenate([s_np, b_np])).to(device)
-            scores = model(x)
-            loss, rank, cls = pair_loss(scores[:cfg.batch], scores[cfg.batch:], cfg.cls_weight)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step += 1
-            acc += (loss.item(), rank.item(), cls.item())
-            n_acc += 1
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                m = acc / n_acc
-                history.append({"step": step, "loss": m[0], "rank": m[1], "cls": m[2]})
-                bar.set_postfix_str(f"loss {m[0]:.4f}")
-                acc[:] = 0
-                n_acc = 0
-            if step % cfg.val_every == 0:
-                run_validation()
-            if step % cfg.checkpoint_every == 0:
-                save()
-            bar.update(1)
-    finally:
-        bar.close()
-    if not vals or vals[-1]["step"] != step:
-        run_validation()
-    save()
-    final = SharpnessNet()
-    final.load_state_dict(best_state)
-    return TrainResult(final.eval(), history, vals, best, step, stopped, time.monotonic() - t0, device,
-                       asdict(cfg))
+
+def _with_weights(net, state: dict[str, Any]):
+    net.load_state_dict(state)
+    return net.eval()
 
 
 def plot_curves(result: TrainResult, path: str | Path) -> Path:
     """``path`` (PNG): the training loss (and its two terms) and the validation AUC / pair accuracy per step."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
-    if result.history:
-        st = [h["step"] for h in result.history]
-        for k, lab in (("loss", "loss"), ("rank", "ranking term"), ("cls", "classification term")):
-            ax[0].plot(st, [h[k] for h in result.history], label=lab, lw=1)
-        ax[0].set_yscale("log")
-    ax[0].set_xlabel("step")
-    ax[0].set_title("training loss")
-    ax[0].legend()
-    if result.validation:
-        st = [v["step"] for v in result.validation]
-        ax[1].plot(st, [v["auc"] for v in result.validation], "o-", label="AUC (unpaired)")
-        ax[1].plot(st, [v["pair_accuracy"] / 100 for v in result.validation], "s-", label="pair accuracy")
-        ax[1].plot(st, [v["balanced_accuracy"] for v in result.validation], "^-", label="best balanced accuracy")
-    ax[1].set_xlabel("step")
-    ax[1].set_title("validation (training sources' held-back frames)")
-    ax[1].legend()
-    fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return _plot_curves(result.history, result.validation, path,
+                        [("loss", "loss"), ("rank", "ranking term"), ("cls", "classification term")],
+                        [("auc", "AUC (unpaired)", 1.0), ("pair_accuracy", "pair accuracy", 0.01),
+                         ("balanced_accuracy", "best balanced accuracy", 1.0)],
+                        "validation (training sources' held-back frames)")

@@ -62,8 +62,8 @@ from ..raster import rasterize
 from .config import SlamConfig
 from .frames import SlamFrame
 from .gaussians import GaussianMap
-from .keyframes import KeyframeInput, tensor_rgb
-from .mapping import Keyframe, Mapper, SharpFrameModel, SubframeModel
+from .keyframes import KeyframeInput, blur_frame_model, tensor_rgb
+from .mapping import Keyframe, Mapper, SharpFrameModel
 from .prior import MotionPrior
 from .records import FrameRecord, Stopwatch
 
@@ -230,8 +230,10 @@ class MapBackend:
         """Keyframes routed as sharp before the threshold had a history (the relative policy's warm-up) are
         re-judged with the current threshold; those now below it are mapped from then on through their blur model
         (virtual sub-frames against the observation, weight ``w_deblur``) with the exposure taken from the central
-        difference of the neighbouring frames' poses. Returns how many changed."""
-        if self.cfg.blur_handling != "detector" or self.detector is None:
+        difference of the neighbouring frames' poses (:func:`~blurbench.slam.keyframes.blur_frame_model`: one render
+        at the keyframe pose with ``mapping.subframe_render`` off). Returns how many changed; none with
+        ``mapping.rejudge_keyframes`` off."""
+        if self.cfg.blur_handling != "detector" or self.detector is None or not self.cfg.mapping.rejudge_keyframes:
             return 0
         thr = self.threshold if self.threshold is not None else self.router.policy.threshold(self.detector)
         changed = 0
@@ -252,7 +254,7 @@ class MapBackend:
             if prev is None:  # the first frame: the motion towards the next one, mirrored
                 prev = extrapolate_pose(kf.T_wc, nxt, -1.0)
             ex = self.prior.exposure(kf.T_wc, prev, dt_prev, T_next=nxt, dt_next_s=dt_next)
-            kf.model = SubframeModel(invert_T(ex.T_c_start_c_mid), invert_T(ex.T_c_end_c_mid), self.cfg.n_sub)
+            kf.model = blur_frame_model(invert_T(ex.T_c_start_c_mid), invert_T(ex.T_c_end_c_mid), self.cfg)
             kf.frame_class = "deblurred"
             kf.target_rgb = tensor_rgb(self.kf_frames[kf.kf_id].rgb, self.device)
             changed += 1

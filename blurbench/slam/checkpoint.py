@@ -50,6 +50,7 @@ def save_checkpoint(system) -> None:
         "next": system.next, "wall_s": system.wall_s, "gmap": b.gmap.state_dict(),
         "keyframes": [{"kf_id": kf.kf_id, "frame_index": kf.frame_index, "T_wc": kf.T_wc,
                        "frame_class": kf.frame_class, "exposure": kf.exposure.detach().cpu(),
+                       "exposure_scales": kf.exposure_scales.detach().cpu(),
                        "subframes": None if not isinstance(kf.model, SubframeModel) else
                        (kf.model.T_mid_start, kf.model.T_mid_end, kf.model.n_sub),
                        "input": _input_state(b.kf_inputs[kf.kf_id])}
@@ -114,6 +115,7 @@ def load_checkpoint(system) -> None:
         kf.frame_class = d["frame_class"]
         kf.model = SubframeModel(*d["subframes"]) if d["subframes"] is not None else SharpFrameModel()
         kf.exposure = d["exposure"].to(device)
+        kf.exposure_scales = d.get("exposure_scales", torch.zeros(0, 2, 3)).to(device)
         b.restore_keyframe(kf, fr, inp)
     for (i, j, T, info, kind) in state["edges"]:
         b.graph.add_edge(i, j, T, information=info, kind=kind)

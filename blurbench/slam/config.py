@@ -30,6 +30,9 @@ KERNELS = ("huber", "student_t")
 """Robust kernels of the tracker (:func:`blurbench.slam.tracking.robust_weights`)."""
 LOOP_BACKENDS = ("auto", "pycolmap", "opencv")
 """Absolute-pose back-ends of loop verification (re-exported as ``blurbench.slam.loop.BACKENDS``)."""
+EXPOSURE_MODELS = ("affine", "per_scale")
+"""How the mapper's exposure compensation ``exp(a)·I + b`` is shared over the colour loss's scales
+(:class:`MappingConfig` ``exposure_model``)."""
 
 
 def _f(default, help_text: str, choices: tuple | None = None):
@@ -178,6 +181,40 @@ class MappingConfig:
     near: float = _f(0.05, "near clipping distance of the renders (metres)")
     far: float = _f(20.0, "far clipping distance of the renders (metres)")
     seed: int = _f(0, "random seed (the window keyframe drawn per iteration)")
+    # the parts of the map's blur handling, each switchable for an ablation (issue 15); every default is the full
+    # system, and with all of them at their defaults the mapper runs exactly as before they existed
+    fallback: bool = _f(True, "failed keyframes (deblurring did not help) are mapped through n_sub virtual "
+                              "sub-frames along their exposure against the observation (BRIEF §3, Algorithm 1); "
+                              "false: through one render at the keyframe pose, as a sharp frame would be (the "
+                              "paper's 'without fallback' ablation; the loss weight stays w_fail)")
+    subframe_render: bool = _f(True, "every keyframe whose blur is modelled (failed ones with fallback, deblurred "
+                                     "ones with deblurred_target=blur_model or blur_handling=all, keyframes "
+                                     "re-judged blurry) is rendered as the linear-light average of n_sub virtual "
+                                     "sub-frames along its exposure; false: one render at its mid-exposure pose "
+                                     "against the same target")
+    exposure: bool = _f(True, "exposure compensation: the render is compared as exp(a)·I + b with (a, b) learned "
+                              "per keyframe and colour channel (lr_exposure); false: as it is (a = b = 0, never "
+                              "optimised)")
+    exposure_model: str = _f("affine", "affine: one (a, b) per keyframe shared by every scale of the colour loss; "
+                                       "per_scale: one (a, b) per keyframe and per scale (loss_scales; BRIEF §4). "
+                                       "The full-resolution one is applied to the written renders",
+                             choices=EXPOSURE_MODELS)
+    loss_scales: int = _f(1, "scales of the colour loss: the render and its target at full resolution and halved "
+                             "(2×2 mean) loss_scales − 1 times, the colour terms averaged over the scales (1: full "
+                             "resolution only; the coarsest scale needs 11 px per side for SSIM)")
+    class_weights: bool = _f(True, "weight each keyframe's loss by its class (w_sharp, w_deblur, w_fail); false: "
+                                   "every keyframe weighs 1")
+    rejudge_keyframes: bool = _f(True, "keyframes routed sharp before the threshold had a history (the relative "
+                                       "policy's warm-up) are re-judged at each new keyframe, and those now below "
+                                       "the threshold are mapped through their blur model; false: a keyframe keeps "
+                                       "the class it was made with")
+
+    def __post_init__(self) -> None:
+        if self.exposure_model not in EXPOSURE_MODELS:
+            raise ConfigError(f"MappingConfig.exposure_model (mapping.exposure_model) must be one of "
+                              f"{', '.join(EXPOSURE_MODELS)}, not {self.exposure_model!r}")
+        if self.loss_scales < 1:
+            raise ConfigError(f"MappingConfig.loss_scales (mapping.loss_scales) must be >= 1, got {self.loss_scales}")
 
 
 @dataclass
@@ -341,6 +378,30 @@ class OnnxOptions:
             self.providers = tuple(self.providers)
 
 
+@dataclass
+class LearnedOptions:
+    """Options of the ``learned`` deblurrer (:class:`blurbench.slam.deblur.LearnedDeblurrer`: the network trained
+    here by `blurbench train deblur`, through onnxruntime)."""
+
+    model: str | None = _f(None, "the network: a .onnx file (e.g. your own EVSSM export; checked against the SHA-256 "
+                                 "of a sidecar <model>.json when one lies beside it) (unset: the shipped "
+                                 "blurbench/data/models/deblur_mid.onnx)")
+    colour: str = _f("auto", "colour encoding of the network's input and output: auto (the sidecar's, else srgb), "
+                             "srgb or linear", choices=("auto", *ONNX_COLOURS))
+    multiple_of: int | None = _f(None, "reflect-pad height and width up to a multiple of this and crop back (unset: "
+                                       "the sidecar's, else 1)")
+    providers: tuple[str, ...] | None = _f(None, "onnxruntime execution providers, in order (unset: "
+                                                 "CPUExecutionProvider)")
+
+    def __post_init__(self) -> None:
+        if self.colour not in ("auto", *ONNX_COLOURS):
+            raise ConfigError(f"colour must be one of auto, {', '.join(ONNX_COLOURS)}, not {self.colour!r}")
+        if self.multiple_of is not None and self.multiple_of < 1:
+            raise ConfigError(f"multiple_of must be >= 1, got {self.multiple_of}")
+        if self.providers is not None:
+            self.providers = tuple(self.providers)
+
+
 def _deblurrer_options(cls: type, name: str):
     """A section of :class:`FrontendConfig` holding the options of deblurrer ``name`` (written to config.yaml, and
     accepted with other than default values, only when ``deblurrer`` is ``name``)."""
@@ -387,7 +448,8 @@ class FrontendConfig:
     robust_max_ratio: float = _f(0.9, "success_test=robust: deblurring failed above this ratio (it must raise the "
                                       "edge energy at the σ scale by at least 1/0.9 ≈ 11 %)")
     deblurrer: str = _f("richardson_lucy", "deblurrer for blurry frames: richardson_lucy (RL-TV with the per-pixel "
-                                           "motion kernel from the tracker's velocity and depth), wiener, onnx, none "
+                                           "motion kernel from the tracker's velocity and depth), wiener, onnx, learned "
+                                           "(the network trained here, blurbench train deblur), none "
                                            "(its options: the section of the same name)")
     blur_samples: int | None = _f(None, "sub-instants S of the per-pixel blur field over the exposure (unset: about "
                                         "one per pixel of the longest blur path, 3 to max_blur_samples)")
@@ -397,6 +459,7 @@ class FrontendConfig:
     richardson_lucy: RichardsonLucyOptions = _deblurrer_options(RichardsonLucyOptions, "richardson_lucy")
     wiener: WienerOptions = _deblurrer_options(WienerOptions, "wiener")
     onnx: OnnxOptions = _deblurrer_options(OnnxOptions, "onnx")
+    learned: LearnedOptions = _deblurrer_options(LearnedOptions, "learned")
 
     def __post_init__(self) -> None:
         self.deblurrer = self.deblurrer.strip().lower()

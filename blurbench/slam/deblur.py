@@ -53,7 +53,7 @@ import torch.nn.functional as F
 from ..errors import BlurbenchError, ConfigError, DataFormatError, DataMissingError
 from ..geometry import check_rigid, invert_T
 from ..motion import exposure_instants, subframe_poses
-from .config import OnnxOptions, RichardsonLucyOptions, WienerOptions
+from .config import LearnedOptions, OnnxOptions, RichardsonLucyOptions, WienerOptions
 
 # ----------------------------------------------------------------------------------------------------------------
 # exposure sub-poses and the blur field
@@ -632,6 +632,83 @@ class OnnxDeblurrer:
         return (srgb_to_linear(y) if self.colour == "srgb" else y).astype(np.float32)
 
 
+LEARNED_MODEL_FILE = Path(__file__).resolve().parents[1] / "data" / "models" / "deblur_mid.onnx"
+"""The shipped learned deblurrer (``blurbench train deblur --target mid --ship``; its sidecar: the same name with
+``.json``): the default model of the ``learned`` deblurrer."""
+LEARNED_INPUT = ("input 'image' [1, 3, H, W] float32 sRGB in [0, 1] (NCHW; H, W multiples of the sidecar's "
+                 "multiple_of: the deblurrer reflect-pads and crops back), output 'sharp' of the same shape and "
+                 "colour space (a residual added to the input inside the model; clip to [0, 1])")
+"""The shipped model's input contract (recorded in its sidecar)."""
+
+
+def verify_learned_model(model: str | Path = LEARNED_MODEL_FILE) -> dict[str, Any]:
+    """Check a learned-deblurrer model against the SHA-256 its sidecar (``<model>.json``) records; return the
+    sidecar. A missing file, an unreadable sidecar or a mismatch is a :class:`DataFormatError` naming the file."""
+    import json
+
+    from ..metrics.deep import onnx_file_problem
+
+    model = Path(model)
+    side = model.with_suffix(".json")
+    try:
+        meta = json.loads(side.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise DataFormatError(side, f"cannot read the model sidecar ({e})",
+                              expected="the JSON `blurbench train deblur` writes beside the .onnx") from None
+    if not isinstance(meta.get("sha256"), str):
+        raise DataFormatError(side, "missing or invalid 'sha256'", expected="the JSON `blurbench train deblur` writes "
+                              "beside the .onnx (name, sha256, multiple_of, colour, training, validation, ...)")
+    problem = onnx_file_problem(model, meta)
+    if problem:
+        raise DataFormatError(model, problem, expected=f"the file whose SHA-256 is {meta['sha256']}")
+    return meta
+
+
+class LearnedDeblurrer(OnnxDeblurrer):
+    """The learned deblurring network through onnxruntime (:class:`OnnxDeblurrer`'s contract): by default the
+    model trained and shipped here (:data:`LEARNED_MODEL_FILE`, a NAFNet-style U-Net trained on blurbench's own
+    synthesis with the mid-exposure latent as the target: :mod:`blurbench.learn.deblur_train`), checked against
+    the SHA-256 its sidecar records; ``model``: a user's own ONNX file instead (e.g. an EVSSM export: one
+    ``[1, 3, H, W]`` input and output), verified the same way when a sidecar ``<model>.json`` lies beside it.
+    ``colour`` (``auto``) / ``multiple_of`` (None): the sidecar's (without one: ``srgb`` and 1). The blur ``field`` is ignored
+    (the network is blind)."""
+
+    name = "learned"
+
+    def __init__(self, model: str | Path | None = None, colour: str = "auto", multiple_of: int | None = None,
+                 providers: list[str] | None = None):
+        path = Path(model).expanduser() if model else LEARNED_MODEL_FILE
+        if not path.is_file():
+            where = (f"the shipped model belongs at {LEARNED_MODEL_FILE} (+ {LEARNED_MODEL_FILE.with_suffix('.json').name}):"
+                     " reinstall blurbench, or train and ship it with `blurbench train deblur --target mid --ship`"
+                     if model is None else "model=PATH must name an existing .onnx file (a path, absolute or relative "
+                     "to the working folder)")
+            raise DataMissingError(f"learned deblurrer: model file {path} not found", hint=where)
+        meta: dict[str, Any] = {}
+        if model is None or path.with_suffix(".json").is_file():
+            meta = verify_learned_model(path)
+        super().__init__(path, colour=meta.get("colour", "srgb") if colour in (None, "auto") else colour,
+                         multiple_of=int(multiple_of or meta.get("multiple_of", 1)), providers=providers)
+        self.meta = meta
+
+
+def verify_learned_deblurrer(photo_srgb8: np.ndarray, model: str | Path | None = None) -> str:
+    """``blurbench weights verify learned``: the model's SHA-256 against its sidecar, then one deblurred
+    photograph (``[H, W, 3] uint8`` sRGB; shape, finite values); returns the report line (errors raise)."""
+    from ..color import srgb8_to_linear
+
+    d = LearnedDeblurrer(model)
+    img = srgb8_to_linear(np.ascontiguousarray(photo_srgb8[:240, :320]))
+    out = d.deblur(img)
+    if out.shape != img.shape or not np.isfinite(out).all():
+        raise DataFormatError(d.path, f"output {out.shape} for a {img.shape} image", expected="the input's shape")
+    v = d.meta.get("validation", {}).get("best", {})
+    figs = (f"; validation PSNR {v['psnr']:.2f} dB vs input {v['psnr_input']:.2f} dB (target "
+            f"{d.meta.get('training', {}).get('target', '?')})" if "psnr" in v else "")
+    return (f"learned: ok ({d.path.name}, SHA-256 {d.meta.get('sha256', '(no sidecar)')[:16]}... as its sidecar "
+            f"records; deblurred a {img.shape[1]}x{img.shape[0]} photograph{figs})")
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # registry
 
@@ -672,6 +749,9 @@ register_deblurrer("wiener", WienerDeblurrer, "regularised FFT Wiener for a spat
 register_deblurrer("onnx", OnnxDeblurrer, "a trained network through onnxruntime (NCHW float32 sRGB in [0, 1])",
                    False, options=OnnxOptions)
 register_deblurrer("none", NoDeblurrer, "no deblurring (the image unchanged)", False)
+register_deblurrer("learned", LearnedDeblurrer, "the network trained here (blurbench train deblur; default: the shipped "
+                   "mid-exposure model, option model=PATH for your own ONNX file) through onnxruntime", False,
+                   options=LearnedOptions)
 
 
 def deblurrer_takes_device(name: str) -> bool:

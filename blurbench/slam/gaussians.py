@@ -6,8 +6,9 @@ Parameters (``N`` Gaussians, float32, one device; the tensors are the optimiser'
 - ``log_scales [N, 3]`` (scale = ``exp``, m); ``opacity_logits [N]`` (opacity = sigmoid);
 - ``colors [N, 3]`` sRGB-encoded colour in [0, 1] as the camera records it (no activation; clamped on render);
 - ``anchor [N]`` int64: the keyframe whose depth created the Gaussian. Pose corrections of a keyframe move its
-  Gaussians rigidly (:meth:`GaussianMap.apply_pose_corrections`), depth changes move them along the keyframe's
-  rays (:meth:`GaussianMap.apply_depth_change`, BRIEF §4, Eq. update_gaussian).
+  Gaussians rigidly (:meth:`GaussianMap.apply_pose_corrections`). A keyframe's depth never changes after it is
+  made (the observed depth, or the depth prior's once; no stage refines or rescales it), so the paper's depth
+  deformation (Eq. update_gaussian) has nothing to follow here and is not implemented.
 
 PLY export follows the layout of the original 3D Gaussian Splatting code that splat viewers read: ``x y z nx ny nz
 f_dc_0..2 f_rest_0..44 opacity scale_0..2 rot_0..3`` (binary little-endian float32, ``f_dc = (rgb − 0.5)/C0`` with
@@ -191,34 +192,6 @@ class GaussianMap:
             self.quats[sel] = quat_multiply_wxyz(rotmat_to_quat_wxyz(Ct[:3, :3])[None], self.quats[sel])
             moved += int(sel.sum())
         return moved
-
-    @torch.no_grad()
-    def apply_depth_change(self, keyframe_id: int, t_K: np.ndarray, depth_old: torch.Tensor,
-                           depth_new: torch.Tensor) -> None:
-        """Eq. update_gaussian: the Gaussians anchored to ``keyframe_id`` slide along the keyframe's rays when its
-        depth changes from ``d`` to ``d'``: ``μ' = μ + (d' − d)/d · (μ − t_K)``; their scales follow ``d'/d``.
-
-        ``t_K [3]``: the keyframe camera centre (world, m); ``depth_old``, ``depth_new``: ``[M]`` per anchored
-        Gaussian (in anchor order), the keyframe depth before and after at the Gaussian's pixel (m).
-        """
-        sel = torch.nonzero(self.anchor == int(keyframe_id)).flatten()
-        if sel.numel() == 0:
-            return
-        if depth_old.shape != (sel.numel(),) or depth_new.shape != (sel.numel(),):
-            raise ValueError(f"depth_old/depth_new must be [{sel.numel()}] (one per anchored Gaussian)")
-        t = torch.as_tensor(np.asarray(t_K, dtype=np.float64), dtype=self.means.dtype, device=self.device)
-        d0 = depth_old.to(self.means).clamp_min(1e-6)
-        ratio = depth_new.to(self.means) / d0
-        mu = self.means[sel]
-        self.means[sel] = mu + (ratio - 1.0)[:, None] * (mu - t)
-        self.log_scales[sel] = self.log_scales[sel] + torch.log(ratio.clamp_min(1e-6))[:, None]
-
-    @torch.no_grad()
-    def anchored_depths(self, keyframe_id: int, T_wc: np.ndarray) -> torch.Tensor:
-        """Camera-space depth (m) of the Gaussians anchored to ``keyframe_id`` seen from ``T_wc``."""
-        sel = self.anchor == int(keyframe_id)
-        T_cw = torch.as_tensor(np.linalg.inv(T_wc), dtype=self.means.dtype, device=self.device)
-        return self.means[sel] @ T_cw[2, :3] + T_cw[2, 3]
 
     # ------------------------------------------------------------------------------------------ state / files
     def state_dict(self) -> dict[str, torch.Tensor]:

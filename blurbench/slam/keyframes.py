@@ -53,19 +53,32 @@ def build_keyframe(kf_id: int, fr: SlamFrame, T_wc: np.ndarray, inp: KeyframeInp
     and drops its pyramid.
 
     Failed frames (and, for ``--blur-handling all``, every frame) are mapped through their blur model against the
-    observation; deblurred frames against the deblurred image (or through the blur model with
-    ``deblurred_target=blur_model``); sharp frames against the observation."""
+    observation (failed ones only with ``mapping.fallback``, else through one render); deblurred frames against the
+    deblurred image (or through the blur model with ``deblurred_target=blur_model``); sharp frames against the
+    observation. The blur model is :func:`blur_frame_model`."""
     cls = inp.frame_class
-    blur_model = cls == "failed" or (cls != "sharp" and (cfg.blur_handling == "all"
-                                                          or cfg.deblurred_target == "blur_model"))
+    if cls == "failed":
+        blur_model = bool(cfg.mapping.fallback)
+    else:
+        blur_model = cls != "sharp" and (cfg.blur_handling == "all" or cfg.deblurred_target == "blur_model")
     target = inp.deblurred if (cls == "deblurred" and inp.deblurred is not None and not blur_model) else fr.rgb
-    model = SubframeModel(inp.T_mid_start, inp.T_mid_end, cfg.n_sub) if blur_model else SharpFrameModel()
+    model = blur_frame_model(inp.T_mid_start, inp.T_mid_end, cfg) if blur_model else SharpFrameModel()
     kf = Keyframe(kf_id=kf_id, frame_index=fr.index, timestamp_s=fr.timestamp_s, T_wc=np.asarray(T_wc).copy(),
                   target_rgb=tensor_rgb(target, device), depth_m=torch.as_tensor(fr.depth_m, device=device),
                   frame_class=cls, model=model, exposure=torch.zeros(2, 3, device=device))
     fr.track_image = tracking_image(cfg.track_on, fr.rgb, cls, inp.deblurred, first=inp.first)
     fr.pyramid = None
     return kf
+
+
+def blur_frame_model(T_mid_start: np.ndarray, T_mid_end: np.ndarray, cfg: SlamConfig):
+    """The frame model of a keyframe whose blur is modelled: ``n_sub`` virtual sub-frames along the exposure
+    (:class:`~blurbench.slam.mapping.SubframeModel`; ``T_mid_start``, ``T_mid_end``: ``[4, 4]`` the exposure's
+    start / end cameras in the mid-exposure camera frame), or, with ``mapping.subframe_render`` off, one render at the
+    mid-exposure pose (:class:`~blurbench.slam.mapping.SharpFrameModel`)."""
+    if not cfg.mapping.subframe_render:
+        return SharpFrameModel()
+    return SubframeModel(T_mid_start, T_mid_end, cfg.n_sub)
 
 
 def tensor_rgb(rgb_u8: np.ndarray, device) -> torch.Tensor:

@@ -10,6 +10,19 @@ the exposure-adjusted render ``exp(a) ⊙ I + b`` (``a, b [3]`` learned per keyf
 (the observation; for deblurred frames the deblurred image); the depth term is on pixels with valid observed depth;
 the scale regulariser penalises elongated Gaussians: ``mean(max(0, s_max/s_min − r_max))``.
 
+**Scales and exposure.** With ``loss_scales = S > 1`` the colour term is the mean of the same term at ``S`` scales
+(:func:`colour_loss` over :func:`image_pyramid`: the render and the target at full resolution and halved by 2×2
+means ``S − 1`` times; the depth term stays at full resolution). The exposure ``exp(a)·I + b`` is applied at every
+scale: ``exposure_model = "affine"`` shares the keyframe's one ``(a, b)`` (:attr:`Keyframe.exposure`) over the
+scales, ``"per_scale"`` learns one per keyframe and scale (BRIEF §4; :attr:`Keyframe.exposure_scales` holds the
+coarser ones). ``exposure = False`` compares the raw render (``a = b = 0``, not optimised).
+
+**Ablation switches** (:class:`MappingConfig`): ``fallback`` (failed keyframes through virtual sub-frames, or one
+render), ``subframe_render`` (any blur-modelled keyframe through virtual sub-frames, or one render at its mid pose;
+both read where keyframes get their frame model, :func:`blurbench.slam.keyframes.blur_frame_model`), ``exposure``,
+``exposure_model``, ``class_weights`` (``w_class``, or 1 for every keyframe), ``rejudge_keyframes``
+(:meth:`blurbench.slam.backend.MapBackend.reclassify_keyframes`).
+
 **Frame models.** How the map predicts a keyframe's image is the frame's :class:`FrameModel`: a sharp frame is one
 render (:class:`SharpFrameModel`); a frame whose blur is modelled (failed frames, BRIEF §3 / Algorithm 1) is the
 linear-light average of ``N_sub`` virtual sub-frames rendered along the exposure from its start to its end pose
@@ -31,6 +44,7 @@ from typing import Protocol
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ..color import srgb_to_linear_torch, linear_to_srgb_torch
 from ..ssim import ssim_torch
@@ -61,7 +75,11 @@ class Keyframe:
     """``sharp`` | ``deblurred`` | ``failed``."""
     model: "FrameModel"
     exposure: torch.Tensor = field(default_factory=lambda: torch.zeros(2, 3))
-    """``[2, 3]``: per-channel ``(a, b)`` of ``exp(a)·I + b``."""
+    """``[2, 3]``: per-channel ``(a, b)`` of ``exp(a)·I + b`` (at full resolution; with ``exposure_model="affine"``
+    at every scale)."""
+    exposure_scales: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 2, 3))
+    """``[S − 1, 2, 3]``: ``exposure_model="per_scale"`` only, the ``(a, b)`` of the coarser scales ``1 .. S − 1``
+    of the colour loss (empty otherwise)."""
 
 
 class FrameModel(Protocol):
@@ -134,10 +152,48 @@ class SubframeModel:
         return rgb, torch.stack(depths).mean(0), torch.stack(alphas).mean(0)
 
 
+def image_pyramid(img: torch.Tensor, levels: int) -> list[torch.Tensor]:
+    """``[img, img halved, ...]``: ``levels`` images ``[H_s, W_s, 3]``, each the 2×2 mean of the one before
+    (``H_s = H // 2^s``; an odd last row or column is dropped)."""
+    out = [img]
+    x = img.permute(2, 0, 1)[None]
+    for _ in range(1, int(levels)):
+        x = F.avg_pool2d(x, 2)
+        out.append(x[0].permute(1, 2, 0))
+    return out
+
+
+def colour_loss(renders: list[torch.Tensor], targets: list[torch.Tensor], exposures: list[torch.Tensor] | None,
+                ssim_weight: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The colour term of the mapping loss over scales: the mean over ``s`` of
+    ``(1 − ssim_weight)·L1 + ssim_weight·(1 − SSIM)`` between ``exp(a_s)·R_s + b_s`` and ``T_s``.
+
+    renders, targets: per scale ``[H_s, W_s, 3]`` sRGB (finest first); exposures: per scale ``[2, 3]`` ``(a_s, b_s)``
+    (per colour channel), or None for no exposure compensation. Returns ``(loss, L1 at the finest scale)``."""
+    terms, l1_0 = [], None
+    for s, (r, t) in enumerate(zip(renders, targets)):
+        if exposures is not None:
+            a, b = exposures[s][0], exposures[s][1]
+            r = torch.exp(a) * r + b
+        l1 = (r - t).abs().mean()
+        terms.append((1 - ssim_weight) * l1 + ssim_weight * (1 - ssim_torch(r, t)))
+        if s == 0:
+            l1_0 = l1
+    return (terms[0] if len(terms) == 1 else torch.stack(terms).mean()), l1_0
+
+
 class Mapper:
     """Optimises a :class:`GaussianMap` over keyframes. Device and dtype follow the map (float32)."""
 
     def __init__(self, cfg: MappingConfig, K: torch.Tensor, width: int, height: int):
+        from ..errors import ConfigError
+        from ..ssim import SSIM_MIN_SIZE
+
+        coarsest = min(int(width), int(height)) // 2 ** (int(cfg.loss_scales) - 1)
+        if coarsest < SSIM_MIN_SIZE:
+            raise ConfigError(f"mapping.loss_scales={cfg.loss_scales} at {width}x{height}: the coarsest scale would "
+                              f"be {coarsest} px on its short side, SSIM needs at least {SSIM_MIN_SIZE}; use fewer "
+                              "scales")
         self.cfg = cfg
         self.K = K
         self.width, self.height = int(width), int(height)
@@ -149,17 +205,17 @@ class Mapper:
 
     def class_weight(self, frame_class: str) -> float:
         c = self.cfg
+        if not c.class_weights:
+            return 1.0
         return {"sharp": c.w_sharp, "deblurred": c.w_deblur, "failed": c.w_fail}[frame_class]
 
     def loss(self, gmap: GaussianMap, kf: Keyframe, pose_delta: torch.Tensor | None):
         """The per-keyframe loss (module docstring) and the ``means2d`` tensor of the render."""
         c = self.cfg
         rgb, depth, _alpha = kf.model.predict(gmap, kf, self.K, self.width, self.height, pose_delta, c)
-        a, b = kf.exposure[0], kf.exposure[1]
-        rgb = torch.exp(a) * rgb + b
-        tgt = kf.target_rgb
-        l1 = (rgb - tgt).abs().mean()
-        colour = (1 - c.ssim_weight) * l1 + c.ssim_weight * (1 - ssim_torch(rgb, tgt))
+        S = int(c.loss_scales)
+        colour, l1 = colour_loss(image_pyramid(rgb, S), image_pyramid(kf.target_rgb, S),
+                                 self.scale_exposures(kf) if c.exposure else None, c.ssim_weight)
         valid = kf.depth_m > 0
         ldepth = (depth - kf.depth_m).abs()[valid].mean() if bool(valid.any()) else rgb.sum() * 0
         loss = self.class_weight(kf.frame_class) * (c.lambda_rgb * colour + c.lambda_depth * ldepth)
@@ -168,6 +224,13 @@ class Mapper:
             ratio = torch.exp(s.max(-1).values - s.min(-1).values)
             loss = loss + c.lambda_scale * (ratio - c.max_anisotropy).clamp_min(0).mean()
         return loss, kf.model.last_means2d, float(l1.detach())
+
+    def scale_exposures(self, kf: Keyframe) -> list[torch.Tensor]:
+        """The ``[2, 3]`` ``(a, b)`` of each scale of ``kf``'s colour loss (module docstring)."""
+        S = int(self.cfg.loss_scales)
+        if self.cfg.exposure_model == "per_scale" and S > 1:
+            return [kf.exposure] + [kf.exposure_scales[s] for s in range(S - 1)]
+        return [kf.exposure] * S
 
     def optimize(self, gmap: GaussianMap, window: list[Keyframe], iterations: int | None = None,
                  fixed_kf_ids: set[int] | None = None, optimize_poses: bool | None = None) -> dict:
@@ -196,8 +259,15 @@ class Mapper:
             setattr(gmap, n, t)
         deltas = {kf.kf_id: torch.zeros(6, device=gmap.device, requires_grad=True)
                   for kf in window if opt_poses and kf.kf_id not in fixed}
+        per_scale = c.exposure_model == "per_scale" and c.loss_scales > 1
         for kf in window:
-            kf.exposure = kf.exposure.detach().to(gmap.device).requires_grad_(True)
+            kf.exposure = kf.exposure.detach().to(gmap.device).requires_grad_(c.exposure)
+            if per_scale:  # coarser scales a keyframe has no (a, b) for yet start at the identity
+                es = kf.exposure_scales.detach().to(gmap.device)
+                missing = c.loss_scales - 1 - es.shape[0]
+                if missing > 0:
+                    es = torch.cat([es, torch.zeros(missing, 2, 3, device=gmap.device)])
+                kf.exposure_scales = es[:c.loss_scales - 1].requires_grad_(c.exposure)
         opt = self._make_optimizer(leaves, window, deltas)
         grad_acc = torch.zeros(len(gmap), device=gmap.device)
         grad_cnt = torch.zeros(len(gmap), device=gmap.device)
@@ -225,6 +295,7 @@ class Mapper:
         gmap.set_params({n: t.detach() for n, t in gmap.params().items()})
         for kf in window:
             kf.exposure = kf.exposure.detach()
+            kf.exposure_scales = kf.exposure_scales.detach()
         removed = gmap.keep_only(gmap.prune_mask(c.prune_opacity, c.prune_scale_m))
         if frozen is not None:
             gmap.merge(frozen)
@@ -240,8 +311,12 @@ class Mapper:
                   {"params": [leaves["quats"]], "lr": c.lr_quats},
                   {"params": [leaves["log_scales"]], "lr": c.lr_log_scales},
                   {"params": [leaves["opacity_logits"]], "lr": c.lr_opacity},
-                  {"params": [leaves["colors"]], "lr": c.lr_colors},
-                  {"params": [kf.exposure for kf in window], "lr": c.lr_exposure}]
+                  {"params": [leaves["colors"]], "lr": c.lr_colors}]
+        if c.exposure:
+            ex = [kf.exposure for kf in window]
+            if c.exposure_model == "per_scale" and c.loss_scales > 1:
+                ex += [kf.exposure_scales for kf in window]
+            groups.append({"params": ex, "lr": c.lr_exposure})
         if deltas:
             groups.append({"params": list(deltas.values()), "lr": c.lr_pose})
         return torch.optim.Adam(groups, eps=1e-15)

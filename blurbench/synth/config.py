@@ -13,6 +13,8 @@ def _f(default, help: str):
 
 PAIR_CONDITIONS = ("clean", "noise", "jpeg", "noise+jpeg")
 """Sensor conditions of a graded pair (``pair_conditions``), applied to its sharp and blurry image alike."""
+PAIR_TARGETS = ("random", "nearest")
+"""Extra pair targets (``pair_targets``): each is written to the folder of its name beside ``sharp/``."""
 PAIR_JPEG_QUALITY = 75
 """JPEG quality of the ``jpeg`` conditions when ``jpeg_quality`` is unset."""
 
@@ -58,6 +60,16 @@ class SynthConfig:
                                               "noise, jpeg, noise+jpeg; noise uses --noise-gain/--noise-read, jpeg "
                                               "--jpeg-quality or 75), cycled with the amounts; unset: --noise and "
                                               "--jpeg-quality apply to the blurry image only")
+    pair_targets: tuple[str, ...] = _f((), "pairs: extra targets written beside sharp/ (training targets of `blurbench "
+                                           "train deblur`): random (random/: one sub-frame of the exposure, drawn "
+                                           "per pair from its own seeded stream) and nearest (nearest/: the captured "
+                                           "frame nearest to mid-exposure: a real frame of a re-projection source, "
+                                           "the exact render at a capture instant of the demo); both in focus, "
+                                           "noise-free, through the same response as sharp/")
+    mid_offset: float = _f(0.0, "pairs: move each pair's mid-exposure instant off its frame's capture time by "
+                                "u x mid_offset frame intervals, u uniform in [-1, 1] per pair from its own seeded "
+                                "stream (0: exposures centred on the captured frames, so the nearest captured frame "
+                                "is the mid-exposure latent)")
     pair_max_exposure: float = _f(16.0, "graded motion pairs: the longest exposure, in frame intervals, the search "
                                         "for a blur-path length may use (a slower camera stops short of the amount; "
                                         "pairs.csv records the length reached)")
@@ -98,6 +110,13 @@ class SynthConfig:
                 raise ValueError(f"pair condition {c!r} is not one of {', '.join(PAIR_CONDITIONS)}")
         if (self.pair_amounts or self.pair_conditions) and not self.pairs:
             raise ValueError("pair_amounts and pair_conditions need pairs=True (--pairs)")
+        for t in self.pair_targets:
+            if t not in PAIR_TARGETS:
+                raise ValueError(f"pair target {t!r} is not one of {', '.join(PAIR_TARGETS)}")
+        if not 0 <= self.mid_offset <= 0.5:
+            raise ValueError(f"mid_offset must lie in [0, 0.5] frame intervals, got {self.mid_offset}")
+        if (self.pair_targets or self.mid_offset) and not self.pairs:
+            raise ValueError("pair_targets and mid_offset need pairs=True (--pairs)")
         if self.pair_max_exposure <= 0:
             raise ValueError("pair_max_exposure must be > 0 (frame intervals)")
         if self.workers < 1:

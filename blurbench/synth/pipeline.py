@@ -282,6 +282,9 @@ def _config_hash(cfg: SynthConfig, seq: Sequence) -> str:
     d = config_to_dict(cfg)
     for k in ("device", "workers", "preview"):  # how, not what: they do not change the frames
         d.pop(k, None)
+    for k, default in (("pair_targets", []), ("mid_offset", 0.0)):  # newer options: unset, old hashes still match
+        if d.get(k) in (default, (), None):
+            d.pop(k, None)
     payload = json.dumps({"config": d, "input": [seq.name, seq.format, str(seq.root), len(seq)]}, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
@@ -517,6 +520,8 @@ def _synthesize_frame(seq, ctx: _Context, cfg: SynthConfig, i: int, out: Path
     if not cfg.pairs:
         blur_type = ("mixed" if E > 0 else "defocus") if use_defocus else ("motion" if E > 0 else "none")
     t_mid = frame.timestamp_s
+    if cfg.mid_offset:  # mid-exposure off the capture instant (its own stream: the other draws are unchanged)
+        t_mid = float(t_mid) + float(np.random.default_rng([cfg.seed, i, 4]).uniform(-1.0, 1.0)) * cfg.mid_offset * dt
     graded: dict[str, Any] = {}
     if grade.amount_px is not None:  # graded: the exposure and the lens solved for the amount
         lens, E, graded = _graded_blur(seq, ctx, cfg, i, blur_type, grade.amount_px, float(t_mid))
@@ -527,7 +532,12 @@ def _synthesize_frame(seq, ctx: _Context, cfg: SynthConfig, i: int, out: Path
     mid: Latent | None = None
     radii = []
     sub_depths = []
-    for tk, lat in zip(times, source.latents(i, times)):
+    k_random = int(np.random.default_rng([cfg.seed, i, 3]).integers(len(times))) if "random" in cfg.pair_targets \
+        else -1
+    random_lat: Latent | None = None
+    for k, (tk, lat) in enumerate(zip(times, source.latents(i, times))):
+        if k == k_random:
+            random_lat = lat
         if tk == t_mid:
             mid = lat
         sub_depths.append(lat.depth_m)
@@ -559,6 +569,18 @@ def _synthesize_frame(seq, ctx: _Context, cfg: SynthConfig, i: int, out: Path
                                      np.random.default_rng([cfg.seed, i, 2]))
     blur8 = encode_response(blur_lin, sensor)
     sharp8 = encode_response(sharp_lin, sensor)
+    extra_targets: list[tuple[str, np.ndarray]] = []  # (folder, sRGB codes): in focus, noise-free, like sharp/
+    target_rec: dict[str, Any] = {}
+    if random_lat is not None:
+        extra_targets.append(("random", encode_response(_shaded(random_lat.rgb, shade), sensor)))
+        target_rec.update({"random_subframe": k_random, "random_t_s": float(times[k_random]),
+                           "random_of": len(times)})
+    if "nearest" in cfg.pair_targets:  # the captured frame nearest to mid-exposure (the frame itself, no warp)
+        ts = seq.timestamps_s
+        j = int(np.argmin(np.abs(ts - t_mid)))
+        near = source.latent(j, float(ts[j]))
+        extra_targets.append(("nearest", encode_response(_shaded(near.rgb, shade), sensor)))
+        target_rec.update({"nearest_index": j, "nearest_t_s": float(ts[j])})
     if cond is None and cfg.jpeg_quality is not None:
         blur8 = jpeg_roundtrip(blur8, cfg.jpeg_quality)
     if both_jpeg is not None:  # both images JPEG-compressed; stored as PNG so nothing is compressed twice
@@ -595,7 +617,10 @@ def _synthesize_frame(seq, ctx: _Context, cfg: SynthConfig, i: int, out: Path
                            "subframes": cfg.subframes, "blur_path_mean_px": path_mean, "blur_path_max_px": path_max,
                            "defocus_radius_mean_px": float(np.mean([r.mean() for r in radii])) if radii else 0.0,
                            "defocus_radius_max_px": float(max(r.max() for r in radii)) if radii else 0.0,
-                           "gain": float(gain), "source_rgb": str(frame.rgb_path) if frame.rgb_path else None}
+                           "gain": float(gain), "source_rgb": str(frame.rgb_path) if frame.rgb_path else None,
+                           **target_rec}
+    if cfg.mid_offset:
+        rec["capture_timestamp_s"] = float(frame.timestamp_s)
     if cfg.pairs:  # what pairs.csv records of the sensor treatment (and, graded, the amount asked for and reached)
         rec.update({"amount_px": grade.amount_px, "condition": cond or "",
                     "noise": bool(cfg.noise if cond is None else both_noise),
@@ -609,6 +634,9 @@ def _synthesize_frame(seq, ctx: _Context, cfg: SynthConfig, i: int, out: Path
     if cfg.pairs:
         files = [f"sharp/{name}.png", f"blur/{name}{ext}"]
         writes = [(out / files[0], sharp8, q), (out / files[1], blur8, q)]
+        for folder, img8 in extra_targets:
+            files.append(f"{folder}/{name}.png")
+            writes.append((out / files[-1], img8, q))
     else:
         stem = TumWriter.file_stem(t_mid)
         files = [f"rgb/{stem}{ext}", f"sharp/{stem}.png"]
@@ -619,6 +647,11 @@ def _synthesize_frame(seq, ctx: _Context, cfg: SynthConfig, i: int, out: Path
             writes.append((out / files[-1], depth_to_png16(depth), q))
     rec["files"] = files
     return rec, writes
+
+
+def _shaded(rgb_linear: np.ndarray, shade) -> np.ndarray:
+    """A latent image through the camera's vignetting and gain (``shade``: a number or ``[H, W, 1]``), as sharp/."""
+    return rgb_linear if isinstance(shade, float) and shade == 1.0 else rgb_linear * shade
 
 
 def _graded_blur(seq, ctx: _Context, cfg: SynthConfig, i: int, blur_type: str, amount_px: float, t_mid: float
@@ -713,7 +746,7 @@ def _finalize(out: Path, seq: Sequence, cfg: SynthConfig, recs: list[dict], writ
                         f"{r['exposure_s']:.6f}", seq.name, r["source_rgb"] or f"{seq.name}:{r['index']}",
                         f"{r['timestamp_s']:.6f}"] + _grade_cells(r))
         write_text_atomic(out / "pairs.csv", buf.getvalue())
-        return ["sharp/", "blur/", "pairs.csv", "manifest.json", "config.yaml"]
+        return ["sharp/", "blur/", *(f"{t}/" for t in cfg.pair_targets), "pairs.csv", "manifest.json", "config.yaml"]
     assert writer is not None
     for r in recs:
         T = pose_from_tum(np.asarray(r["T_wc"])) if "T_wc" in r else None
