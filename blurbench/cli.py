@@ -681,6 +681,26 @@ def cmd_train_deblur(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_training_options(p, steps: int, batch: int, crop: int, lr: float, item: str, crop_note: str = "") -> None:
+    """The options every ``train`` command shares (:class:`blurbench.learn.loop.LoopConfig`'s settings, the data
+    seed, the device and ``--resume``); the defaults are the network's (its config dataclass holds the same)."""
+    p.add_argument("--steps", type=int, default=steps, help=f"optimiser steps in all (default: {steps})")
+    p.add_argument("--max-minutes", type=float, default=None, metavar="M",
+                   help="stop training after M minutes of wall time, then export the best weights (default: no limit)")
+    p.add_argument("--batch", type=int, default=batch, help=f"{item} per step (default: {batch})")
+    p.add_argument("--crop", type=int, default=crop,
+                   help=f"square random-crop side in pixels{crop_note} (default: {crop})")
+    p.add_argument("--lr", type=float, default=lr, help=f"peak AdamW learning rate (default: {lr:g})")
+    p.add_argument("--val-every", type=int, default=250, help="validate every N steps (default: 250)")
+    p.add_argument("--checkpoint-every", type=int, default=250, help="write checkpoint.pt every N steps (default: 250)")
+    p.add_argument("--seed", type=int, default=0, help="training seed: initial weights and crops (default: 0)")
+    p.add_argument("--data-seed", type=int, default=0, help="synthesis seed of the training pairs (default: 0)")
+    p.add_argument("--device", default="auto", help="torch device: auto (CUDA when present), cpu, cuda[:N] "
+                                                    "(default: auto)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt (same settings and data)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     # only torch-free modules here (config dataclasses, DemoInput): `blurbench --help` must start fast; each command
     # imports what it needs when it runs (tests/test_cli_startup.py)
@@ -1164,21 +1184,12 @@ def build_parser() -> argparse.ArgumentParser:
     td.add_argument("--shared-data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
                     metavar="DIR", help="folder holding 7scenes_redkitchen/ and the held-out sources (default: "
                                         "../shared/data beside the checkout)")
-    td.add_argument("--steps", type=int, default=3000, help="optimiser steps in all (default: 3000)")
-    td.add_argument("--max-minutes", type=float, default=None, metavar="M",
-                    help="stop training after M minutes of wall time, then export the best weights (default: no limit)")
-    td.add_argument("--batch", type=int, default=16, help="pairs per step (default: 16)")
-    td.add_argument("--crop", type=int, default=128, help="square random-crop side in pixels (default: 128)")
-    td.add_argument("--lr", type=float, default=2e-3, help="peak AdamW learning rate (default: 0.002)")
+    _add_training_options(td, steps=3000, batch=16, crop=128, lr=2e-3, item="pairs")
     td.add_argument("--cls-weight", type=float, default=0.5,
                     help="weight of the classification term beside the pairwise ranking term (default: 0.5)")
     td.add_argument("--min-scale", type=float, default=0.5,
                     help="scale augmentation: half of the crops come from a window up to 1/MIN_SCALE times larger, "
                          "shrunk to the crop (1: off; default: 0.5)")
-    td.add_argument("--val-every", type=int, default=250, help="validate every N steps (default: 250)")
-    td.add_argument("--checkpoint-every", type=int, default=250, help="write checkpoint.pt every N steps (default: 250)")
-    td.add_argument("--seed", type=int, default=0, help="training seed: initial weights and crops (default: 0)")
-    td.add_argument("--data-seed", type=int, default=0, help="synthesis seed of the training pairs (default: 0)")
     td.add_argument("--stride", type=int, default=1,
                     help="every N-th 7-Scenes training frame becomes a pair (default: 1: all 300)")
     td.add_argument("--val-fraction", type=float, default=0.15,
@@ -1188,11 +1199,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="demo frames rendered (every 4th becomes a pair; default: 300)")
     td.add_argument("--max-pairs", type=int, default=None, metavar="N",
                     help="at most N pairs per synthesized set (a small trial run; default: all)")
-    td.add_argument("--device", default="auto", help="torch device: auto (CUDA when present), cpu, cuda[:N] "
-                                                     "(default: auto)")
-    td.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     td.add_argument("--workers", type=int, default=1, help="synthesis / scoring worker processes (default: 1)")
-    td.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt (same settings and data)")
     td.add_argument("--ship", action="store_true",
                     help="copy the exported model into the package (blurbench/data/models/), registered as learned_cnn")
     td.add_argument("--evaluate", action="store_true",
@@ -1227,20 +1234,9 @@ def build_parser() -> argparse.ArgumentParser:
     tdb.add_argument("--shared-data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
                      metavar="DIR", help="folder holding 7scenes_redkitchen/ (default: ../shared/data beside the "
                                          "checkout)")
-    tdb.add_argument("--steps", type=int, default=2000, help="optimiser steps in all (default: 2000)")
-    tdb.add_argument("--max-minutes", type=float, default=None, metavar="M",
-                     help="stop training after M minutes of wall time, then export the best weights (default: no "
-                          "limit)")
-    tdb.add_argument("--batch", type=int, default=8, help="crops per step (default: 8)")
-    tdb.add_argument("--crop", type=int, default=64, help="square random-crop side in pixels, a multiple of 16 "
-                                                          "(default: 64)")
-    tdb.add_argument("--lr", type=float, default=1e-3, help="peak AdamW learning rate (default: 0.001)")
+    _add_training_options(tdb, steps=2000, batch=8, crop=64, lr=1e-3, item="crops",
+                          crop_note=", a multiple of 16")
     tdb.add_argument("--width", type=int, default=24, help="the network's channels at its first level (default: 24)")
-    tdb.add_argument("--val-every", type=int, default=250, help="validate every N steps (default: 250)")
-    tdb.add_argument("--checkpoint-every", type=int, default=250,
-                     help="write checkpoint.pt every N steps (default: 250)")
-    tdb.add_argument("--seed", type=int, default=0, help="training seed: initial weights and crops (default: 0)")
-    tdb.add_argument("--data-seed", type=int, default=0, help="synthesis seed of the training pairs (default: 0)")
     tdb.add_argument("--stride", type=int, default=2,
                      help="every N-th 7-Scenes training frame becomes a pair (default: 2)")
     tdb.add_argument("--demo-stride", type=int, default=8,
@@ -1248,11 +1244,7 @@ def build_parser() -> argparse.ArgumentParser:
     tdb.add_argument("--no-demo", action="store_true", help="leave the demo scene out of the training sources")
     tdb.add_argument("--max-pairs", type=int, default=None, metavar="N",
                      help="at most N pairs per synthesized set (a small trial run; default: all)")
-    tdb.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
-                     help="torch device: auto (CUDA when present), cpu, cuda (default: auto)")
-    tdb.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     tdb.add_argument("--workers", type=int, default=1, help="synthesis worker processes (default: 1)")
-    tdb.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt (same settings and data)")
     tdb.add_argument("--export-only", action="store_true",
                      help="no training: export the best weights of OUT/checkpoint.pt again (with --ship: and ship)")
     tdb.add_argument("--ship", action="store_true",

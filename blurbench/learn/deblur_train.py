@@ -30,8 +30,8 @@ import numpy as np
 from ..errors import ConfigError, DataFormatError, DataMissingError
 from ..io import write_json_atomic
 from .deblur_data import TARGET_FOLDER, TARGETS, WORK_SIZE, DeblurData, build, plan
-from .loop import (CHECKPOINT, TrainResult, export_checked, jsonable, onnx_timing, plot_curves, resolve_device,
-                   run_training, training_record, warmup_cosine)
+from .loop import (CHECKPOINT, LoopConfig, TrainResult, export_checked, jsonable, onnx_timing, plot_curves,
+                   prepare_training, run_training, training_record, warmup_cosine, with_weights)
 
 log = logging.getLogger(__name__)
 
@@ -42,44 +42,26 @@ TIMING_CALLS = 10
 
 
 @dataclass
-class DeblurTrainConfig:
-    """Optimisation settings (all recorded in the sidecar). ``target``: mid | random | nearest; ``steps``: optimiser
-    steps in all (a resumed run continues to it); ``batch``: crops per step; ``crop``: square crop side, pixels (a
-    multiple of the network's 16); ``lr``: peak AdamW learning rate (linear warm-up over ``warmup`` steps, cosine
-    decay to 5 % of it at ``steps``); ``width``: the network's channels at its first level; ``val_every`` /
-    ``checkpoint_every`` / ``log_every``: steps; ``max_minutes``: stop the loop after this much wall time of this
-    invocation (None: no limit); ``device``: auto | cpu | cuda[:N]; ``threads``: torch CPU threads (None: torch's
-    default)."""
+class DeblurTrainConfig(LoopConfig):
+    """The deblurrer's settings (all recorded in the sidecar): :class:`~.loop.LoopConfig`'s (``batch``: crops per
+    step; ``crop``: a multiple of the network's 16) plus ``target``: mid | random | nearest; ``width``: the
+    network's channels at its first level."""
 
     target: str = "mid"
-    steps: int = 2000
-    batch: int = 8
-    crop: int = 64
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    warmup: int = 50
     width: int = 24
-    val_every: int = 250
-    checkpoint_every: int = 250
-    max_minutes: float | None = None
-    seed: int = 0
-    device: str = "auto"
-    threads: int | None = None
-    log_every: int = 10
+
+    command = "train deblur"
+    positive = ("width",)
 
     def __post_init__(self) -> None:
         from .deblur_model import MULTIPLE_OF
 
         if self.target not in TARGETS:
             raise ConfigError(f"train deblur: --target must be one of {', '.join(TARGETS)}, not {self.target!r}")
-        for k in ("steps", "batch", "crop", "width", "val_every", "checkpoint_every", "log_every"):
-            if int(getattr(self, k)) < 1:
-                raise ConfigError(f"train deblur: {k} must be >= 1, got {getattr(self, k)}")
+        super().__post_init__()
         if self.crop % MULTIPLE_OF:
             raise ConfigError(f"train deblur: crop must be a multiple of {MULTIPLE_OF} px (the network halves the "
                               f"size four times), got {self.crop}")
-        if self.max_minutes is not None and self.max_minutes <= 0:
-            raise ConfigError(f"train deblur: max_minutes must be > 0, got {self.max_minutes}")
 
 
 @dataclass
@@ -207,13 +189,7 @@ def train_deblur_on_pairs(train: list[DeblurPair], val: list[DeblurPair], cfg: D
         raise DataMissingError("train deblur: no training pairs")
     if not val:
         raise DataMissingError("train deblur: no validation pairs")
-    device = resolve_device(cfg.device)
-    if cfg.threads:
-        torch.set_num_threads(int(cfg.threads))
-    torch.manual_seed(cfg.seed)
-    model = DeblurNet(width=cfg.width).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    rng = np.random.default_rng(cfg.seed)
+    device, model, opt, rng = prepare_training(cfg, lambda: DeblurNet(width=cfg.width))
 
     def step_fn(net, gen: np.random.Generator) -> dict[str, Any]:
         x_np, y_np = sample_crops(train, gen, cfg.batch, cfg.crop)
@@ -229,14 +205,9 @@ def train_deblur_on_pairs(train: list[DeblurPair], val: list[DeblurPair], cfg: D
                        key=_checkpoint_key(cfg), data_key=data_key, out=out, resume=resume, progress=progress,
                        desc=f"train deblur ({cfg.target})", log_every=cfg.log_every, val_every=cfg.val_every,
                        checkpoint_every=cfg.checkpoint_every, max_minutes=cfg.max_minutes,
-                       finish=lambda state: _with_weights(DeblurNet(width=cfg.width), state), device=device,
+                       finish=lambda state: with_weights(DeblurNet(width=cfg.width), state), device=device,
                        config=asdict(cfg))
     return res
-
-
-def _with_weights(net, state: dict[str, Any]):
-    net.load_state_dict(state)
-    return net.eval()
 
 
 def plot_deblur_curves(result: TrainResult, path: str | Path) -> Path:
@@ -392,7 +363,7 @@ def _from_checkpoint(out: Path, cfg: DeblurTrainConfig, digest: str) -> TrainRes
     if state["key"] != _checkpoint_key(cfg) or state["data_key"] != digest:
         raise ConfigError(f"{ckpt}: made with other settings or data ({state['key']}) than these "
                           f"({_checkpoint_key(cfg)}); give the run's own options")
-    return TrainResult(_with_weights(DeblurNet(width=cfg.width), state["best_state"]), state["history"],
+    return TrainResult(with_weights(DeblurNet(width=cfg.width), state["best_state"]), state["history"],
                        state["validation"], state["best"], state["step"], "checkpoint", 0.0, "cpu", asdict(cfg))
 
 

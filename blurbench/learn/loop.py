@@ -30,6 +30,43 @@ CHECKPOINT = "checkpoint.pt"
 """File name of a training run's checkpoint inside its output folder."""
 
 
+@dataclass
+class LoopConfig:
+    """The optimisation settings every network trained here has (each network's config adds its own and may set
+    other defaults). ``steps``: optimiser steps in all (a resumed run continues to it); ``batch``: items per step;
+    ``crop``: square crop side, pixels; ``lr``: peak AdamW learning rate (linear warm-up over ``warmup`` steps,
+    cosine decay to 5 % of it at ``steps``: :func:`warmup_cosine`); ``weight_decay``: AdamW's; ``val_every`` /
+    ``checkpoint_every`` / ``log_every``: steps; ``max_minutes``: stop the loop after this much wall time of this
+    invocation (None: no limit); ``seed``: torch's (initial weights) and the batch generator's; ``device``: auto |
+    cpu | cuda[:N]; ``threads``: torch CPU threads (None: torch's default)."""
+
+    steps: int = 2000
+    batch: int = 8
+    crop: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup: int = 50
+    val_every: int = 250
+    checkpoint_every: int = 250
+    max_minutes: float | None = None
+    seed: int = 0
+    device: str = "auto"
+    threads: int | None = None
+    log_every: int = 10
+
+    command = "train"
+    """The command named in error messages (``train detector``, ``train deblur``)."""
+    positive = ()
+    """The subclass's own integer settings that must be ≥ 1 too."""
+
+    def __post_init__(self) -> None:
+        for k in ("steps", "batch", "crop", "val_every", "checkpoint_every", "log_every", *self.positive):
+            if int(getattr(self, k)) < 1:
+                raise ConfigError(f"{self.command}: {k} must be >= 1, got {getattr(self, k)}")
+        if self.max_minutes is not None and self.max_minutes <= 0:
+            raise ConfigError(f"{self.command}: max_minutes must be > 0, got {self.max_minutes}")
+
+
 def resolve_device(name: str) -> str:
     """``auto`` -> ``cuda`` when torch sees a GPU, else ``cpu``; ``cpu`` / ``cuda[:N]`` checked."""
     import torch
@@ -41,6 +78,27 @@ def resolve_device(name: str) -> str:
     if name != "cpu" and not name.startswith("cuda"):
         raise ConfigError(f"--device {name!r}: expected auto, cpu or cuda[:N]")
     return name
+
+
+def prepare_training(cfg: LoopConfig, build: Callable[[], Any]):
+    """The start every run shares: ``(device, model, optimiser, batch generator)`` — the device resolved, torch's
+    CPU threads set (``cfg.threads``), torch seeded (``cfg.seed``) before ``build()`` makes the initial weights,
+    AdamW (``cfg.lr``, ``cfg.weight_decay``) and the numpy generator the batches are drawn from (``cfg.seed``)."""
+    import torch
+
+    device = resolve_device(cfg.device)
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    torch.manual_seed(cfg.seed)
+    model = build().to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    return device, model, opt, np.random.default_rng(cfg.seed)
+
+
+def with_weights(net, state: dict[str, Any]):
+    """``net`` with the weights ``state`` loaded, in evaluation mode (a run's best weights, for export)."""
+    net.load_state_dict(state)
+    return net.eval()
 
 
 def warmup_cosine(lr: float, warmup: int, steps: int, step: int) -> float:

@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, DataMissingError
-from .loop import CHECKPOINT, TrainResult, plot_curves as _plot_curves, resolve_device, run_training, warmup_cosine
+from .loop import (CHECKPOINT, LoopConfig, TrainResult, plot_curves as _plot_curves, prepare_training, resolve_device,
+                   run_training, warmup_cosine, with_weights)
 
 log = logging.getLogger(__name__)
 
@@ -29,43 +30,28 @@ __all__ = ["CHECKPOINT", "PairArrays", "TrainConfig", "TrainResult", "learning_r
 
 
 @dataclass
-class TrainConfig:
-    """Optimisation settings (all recorded in the sidecar). ``steps``: optimiser steps in all (a resumed run
-    continues to it); ``batch``: pairs per step; ``crop``: square crop side, pixels; ``lr``: peak AdamW learning
-    rate (linear warm-up over ``warmup`` steps, cosine decay to 5 % of it at ``steps``); ``cls_weight``: weight of
-    the classification term; ``min_scale``: half of the crops are taken from a window ``1/u`` times larger
-    (``u`` uniform in [min_scale, 1]) shrunk to the crop (area interpolation: other image scales, other blur sizes;
-    1 = off); ``val_every`` / ``checkpoint_every``: steps; ``max_minutes``: stop the loop after this
-    much wall time of this invocation (None: no limit); ``device``: auto | cpu | cuda[:N]; ``threads``: torch CPU
-    threads (None: torch's default)."""
+class TrainConfig(LoopConfig):
+    """The learned detector's settings (all recorded in the sidecar): :class:`~.loop.LoopConfig`'s (``batch``:
+    pairs per step) plus ``cls_weight``: weight of the classification term; ``min_scale``: half of the crops are
+    taken from a window ``1/u`` times larger (``u`` uniform in [min_scale, 1]) shrunk to the crop (area
+    interpolation: other image scales, other blur sizes; 1 = off)."""
 
     steps: int = 3000
     batch: int = 16
     crop: int = 128
     lr: float = 2e-3
-    weight_decay: float = 1e-4
-    warmup: int = 50
     cls_weight: float = 0.5
     min_scale: float = 0.5
-    val_every: int = 250
-    checkpoint_every: int = 250
-    max_minutes: float | None = None
-    seed: int = 0
-    device: str = "auto"
-    threads: int | None = None
-    log_every: int = 10
+
+    command = "train detector"
 
     def __post_init__(self) -> None:
-        for k in ("steps", "batch", "crop", "val_every", "checkpoint_every", "log_every"):
-            if int(getattr(self, k)) < 1:
-                raise ConfigError(f"train detector: {k} must be >= 1, got {getattr(self, k)}")
+        super().__post_init__()
         if self.crop < 32:
             raise ConfigError(f"train detector: crop must be >= 32 px (the network downsamples four times), got "
                               f"{self.crop}")
         if not 0 < self.min_scale <= 1:
             raise ConfigError(f"train detector: min_scale must be in (0, 1], got {self.min_scale}")
-        if self.max_minutes is not None and self.max_minutes <= 0:
-            raise ConfigError(f"train detector: max_minutes must be > 0, got {self.max_minutes}")
 
 
 @dataclass
@@ -186,13 +172,7 @@ def train_on_pairs(train: list[PairArrays], val: list[PairArrays], cfg: TrainCon
         raise DataMissingError("train detector: no training pairs")
     if not val:
         raise DataMissingError("train detector: no validation pairs (give a val_fraction > 0)")
-    device = resolve_device(cfg.device)
-    if cfg.threads:
-        torch.set_num_threads(int(cfg.threads))
-    torch.manual_seed(cfg.seed)
-    model = SharpnessNet().to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    rng = np.random.default_rng(cfg.seed)
+    device, model, opt, rng = prepare_training(cfg, lambda: SharpnessNet())
 
     def step_fn(net, gen: np.random.Generator) -> dict[str, Any]:
         s_np, b_np = sample_batch(train, gen, cfg.batch, cfg.crop, cfg.min_scale)
@@ -206,13 +186,8 @@ def train_on_pairs(train: list[PairArrays], val: list[PairArrays], cfg: TrainCon
                        key=_checkpoint_key(cfg), data_key=data_key, out=out, resume=resume, progress=progress,
                        desc="train detector", log_every=cfg.log_every, val_every=cfg.val_every,
                        checkpoint_every=cfg.checkpoint_every, max_minutes=cfg.max_minutes,
-                       finish=lambda state: _with_weights(SharpnessNet(), state), device=device, config=asdict(cfg))
+                       finish=lambda state: with_weights(SharpnessNet(), state), device=device, config=asdict(cfg))
     return res
-
-
-def _with_weights(net, state: dict[str, Any]):
-    net.load_state_dict(state)
-    return net.eval()
 
 
 def plot_curves(result: TrainResult, path: str | Path) -> Path:
