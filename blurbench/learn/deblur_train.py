@@ -31,7 +31,8 @@ from ..errors import ConfigError, DataFormatError, DataMissingError
 from ..io import write_json_atomic
 from .deblur_data import TARGET_FOLDER, TARGETS, WORK_SIZE, DeblurData, build, plan
 from .loop import (CHECKPOINT, LoopConfig, TrainResult, export_checked, jsonable, onnx_timing, plot_curves,
-                   prepare_training, run_training, training_record, warmup_cosine, with_weights)
+                   prepare_training, run_training, training_record, draw_window, evaluating, image_tensor,
+                   warmup_cosine, window_chw, with_weights)
 
 log = logging.getLogger(__name__)
 
@@ -124,32 +125,18 @@ def sample_crops(pairs: list[DeblurPair], rng: np.random.Generator, batch: int, 
         h, w = p.blur.shape[:2]
         if h < crop or w < crop:
             raise ConfigError(f"train deblur: crop {crop} px is larger than the {w}x{h} pair {p.name}")
-        i, j = int(rng.integers(h - crop + 1)), int(rng.integers(w - crop + 1))
-        fh, fv = bool(rng.random() < 0.5), bool(rng.random() < 0.5)
-        for src, dst in ((p.blur, x), (p.target, y)):
-            a = src[i:i + crop, j:j + crop]
-            if fh:
-                a = a[:, ::-1]
-            if fv:
-                a = a[::-1]
-            dst[k] = a.transpose(2, 0, 1) / np.float32(255.0)
+        window = draw_window(rng, h, w, crop)
+        x[k] = window_chw(p.blur, window, crop)
+        y[k] = window_chw(p.target, window, crop)
     return x, y
 
 
 def restore(model, images: list[np.ndarray], device: str) -> list[np.ndarray]:
     """The network's output on whole ``[H, W, 3] uint8`` images (H, W multiples of 16), one at a time, as float32
     ``[H, W, 3]`` sRGB clipped to [0, 1] (eval mode, no gradients)."""
-    import torch
-
-    was = model.training
-    model.eval()
-    out = []
-    with torch.no_grad():
-        for img in images:
-            t = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float().div_(255.0)[None]
-            out.append(model(t.to(device))[0].clamp_(0.0, 1.0).cpu().numpy().transpose(1, 2, 0))
-    model.train(was)
-    return out
+    with evaluating(model):
+        return [model(image_tensor(img, device))[0].clamp_(0.0, 1.0).cpu().numpy().transpose(1, 2, 0)
+                for img in images]
 
 
 def validate(model, pairs: list[DeblurPair], device: str) -> dict[str, Any]:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -99,6 +100,50 @@ def with_weights(net, state: dict[str, Any]):
     """``net`` with the weights ``state`` loaded, in evaluation mode (a run's best weights, for export)."""
     net.load_state_dict(state)
     return net.eval()
+
+
+def draw_window(rng: np.random.Generator, h: int, w: int, win: int) -> tuple[int, int, bool, bool]:
+    """A random square window of side ``win`` in an ``h × w`` image and two flips: ``(y, x, flip_h, flip_v)``,
+    drawn from ``rng`` in that order (the order a run's reproducibility rests on)."""
+    y, x = int(rng.integers(h - win + 1)), int(rng.integers(w - win + 1))
+    return y, x, bool(rng.random() < 0.5), bool(rng.random() < 0.5)
+
+
+def window_chw(img: np.ndarray, window: tuple[int, int, bool, bool], win: int, size: int | None = None) -> np.ndarray:
+    """``[3, s, s]`` float32 in [0, 1] from an ``[H, W, 3] uint8`` image: the window of :func:`draw_window`, shrunk to
+    ``size`` with area interpolation when given and different from ``win``, then flipped."""
+    y, x, flip_h, flip_v = window
+    a = img[y:y + win, x:x + win]
+    if size is not None and size != win:
+        import cv2
+
+        a = cv2.resize(a, (size, size), interpolation=cv2.INTER_AREA)
+    if flip_h:
+        a = a[:, ::-1]
+    if flip_v:
+        a = a[::-1]
+    return a.transpose(2, 0, 1) / np.float32(255.0)
+
+
+def image_tensor(img: np.ndarray, device: str):
+    """``[1, 3, H, W]`` float32 in [0, 1] on ``device`` from an ``[H, W, 3] uint8`` image (a whole-image input)."""
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float().div_(255.0)[None].to(device)
+
+
+@contextmanager
+def evaluating(model):
+    """``model`` in evaluation mode without gradients for the block, its training mode restored after."""
+    import torch
+
+    was = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            yield model
+    finally:
+        model.train(was)
 
 
 def warmup_cosine(lr: float, warmup: int, steps: int, step: int) -> float:

@@ -21,7 +21,8 @@ import numpy as np
 
 from ..errors import ConfigError, DataMissingError
 from .loop import (CHECKPOINT, LoopConfig, TrainResult, plot_curves as _plot_curves, prepare_training, resolve_device,
-                   run_training, warmup_cosine, with_weights)
+                   run_training, draw_window, evaluating, image_tensor, warmup_cosine, window_chw,
+                   with_weights)
 
 log = logging.getLogger(__name__)
 
@@ -88,8 +89,6 @@ def sample_batch(pairs: list[PairArrays], rng: np.random.Generator, batch: int, 
     """``(sharp [B, 3, c, c], blur [B, 3, c, c])`` float32 in [0, 1]: ``batch`` pairs drawn with replacement, the
     same random window (side ``c = min(crop, smallest image side)``; with ``min_scale`` < 1, half of the windows
     ``c/u`` wide, ``u ~ U[min_scale, 1]``, shrunk to ``c`` with area interpolation) and flips in both images."""
-    import cv2
-
     c = min(crop, min(min(p.sharp.shape[:2]) for p in pairs))
     s_out = np.empty((batch, 3, c, c), np.float32)
     b_out = np.empty((batch, 3, c, c), np.float32)
@@ -98,17 +97,9 @@ def sample_batch(pairs: list[PairArrays], rng: np.random.Generator, batch: int, 
         h, w = p.sharp.shape[:2]
         u = float(rng.uniform(min_scale, 1.0)) if min_scale < 1.0 and rng.random() < 0.5 else 1.0
         win = min(h, w, int(round(c / u)))
-        y, x = int(rng.integers(h - win + 1)), int(rng.integers(w - win + 1))
-        flip_h, flip_v = bool(rng.random() < 0.5), bool(rng.random() < 0.5)
-        for src, dst in ((p.sharp, s_out), (p.blur, b_out)):
-            a = src[y:y + win, x:x + win]
-            if win != c:
-                a = cv2.resize(a, (c, c), interpolation=cv2.INTER_AREA)
-            if flip_h:
-                a = a[:, ::-1]
-            if flip_v:
-                a = a[::-1]
-            dst[k] = a.transpose(2, 0, 1) / np.float32(255.0)
+        window = draw_window(rng, h, w, win)
+        s_out[k] = window_chw(p.sharp, window, win, c)
+        b_out[k] = window_chw(p.blur, window, win, c)
     return s_out, b_out
 
 
@@ -123,16 +114,8 @@ def pair_loss(s, b, cls_weight: float):
 
 def score_images(model, images: list[np.ndarray], device: str) -> np.ndarray:
     """Scores of whole ``[H, W, 3] uint8`` images, one at a time (eval mode, no gradients)."""
-    import torch
-
-    was = model.training
-    model.eval()
-    out = []
-    with torch.no_grad():
-        for img in images:
-            t = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float().div_(255.0)[None]
-            out.append(float(model(t.to(device)).reshape(-1)[0]))
-    model.train(was)
+    with evaluating(model):
+        out = [float(model(image_tensor(img, device)).reshape(-1)[0]) for img in images]
     return np.asarray(out, np.float64)
 
 
