@@ -58,6 +58,8 @@ def _coerce(value: Any, tp: Any, name: str) -> Any:
     if origin in (list, tuple):
         if isinstance(value, str):
             value = [v.strip() for v in value.split(",") if v.strip()]
+        elif not isinstance(value, (list, tuple)):  # one value (``--set KEY=10`` reads as a number): one element
+            value = [value]
         inner = args[0] if args else str
         out = [_coerce(v, inner, name) for v in value]
         return tuple(out) if origin is tuple else out

@@ -38,6 +38,44 @@ def test_the_kitchen_suite_ranks_by_the_sim3_ate():
     assert sharp.exposure == 0 and sharp.exposure_min == 0 and sharp.noise and sharp.seed == 4  # same noise
 
 
+def test_the_fast_kitchen_suite_exposes_whole_output_intervals_at_stride_9():
+    cfg = B.kitchen_synth_config(2, False, None, "kitchen-fast")
+    assert (cfg.stride, cfg.exposure, cfg.exposure_min, cfg.subframes) == (9, 9.0, 0.25, 19)
+    assert cfg.start == B.KITCHEN_START and cfg.seed == 2 and cfg.schedule == "bursts" and cfg.noise
+    assert B.kitchen_synth_config(2, True, None, "kitchen-fast").exposure == 0
+    suite = B.SUITES["kitchen-fast"]
+    assert suite.ate == "ate_sim3_rmse_m" and suite.data_kind == "semi-synthetic"
+    # 35 output frames end at input frame 130 + 34·9 = 436, before the ground truth's jump at 448
+    assert B.KITCHEN_START + (suite.default_frames - 1) * cfg.stride <= 439
+    names = [r.name for r in suite.rows]
+    assert len(set(names)) == len(names) and all("," not in n for n in names)  # --rows splits on commas
+    assert {"default", "off", "sharp input", "learned deblurrer", "opencv"} <= set(names)
+
+
+def test_unknown_rows_are_refused_before_anything_runs(tmp_path):
+    from blurbench.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown row.*'learned'.*rows: "):
+        B.bench_slam(("kitchen-fast",), rows=("default", "learned"), work=tmp_path, write=False, progress=None)
+    with pytest.raises(ValueError, match="unknown suite"):
+        B.bench_slam(("nope",), work=tmp_path, write=False, progress=None)
+
+
+def test_targets_of_the_fast_kitchen_suite_check_that_blur_limits_tracking_first():
+    res = {"default": {s: _result(0.040 + 0.001 * s, 22.0) for s in range(3)},
+           "off": {s: _result(0.045 + 0.001 * s, 21.5) for s in range(3)},
+           "sharp input": {s: _result(0.033 + 0.001 * s, 23.0) for s in range(3)},
+           "learned deblurrer": {s: _result(0.040 + 0.001 * s, 22.5 + 0.01 * s) for s in range(3)}}
+    t = B.targets("kitchen-fast", B.aggregate(res), res)
+    assert t["the suite's blur limits tracking: sharp-input control's ATE below off's, beyond the spread"]["ok"]
+    assert not t["ATE learned deblurrer vs RL-TV (default), beyond the spread"]["ok"]  # equal means
+    assert t["held-out PSNR learned deblurrer vs RL-TV (default), beyond the spread"]["ok"]
+    assert t["ATE default <= 0.9 x off, beyond the spread"]["ok"]  # the kitchen checks apply too: 0.041 / 0.046
+    res["sharp input"] = res["off"]
+    t = B.targets("kitchen-fast", B.aggregate(res), res)
+    assert not t["the suite's blur limits tracking: sharp-input control's ATE below off's, beyond the spread"]["ok"]
+
+
 def test_targets_of_the_kitchen_suite():
     res = {"default": {s: _result(0.010 + 0.0005 * s, 24.0 + 0.1 * s) for s in range(3)},
            "off": {s: _result(0.015 + 0.0005 * s, 22.5 + 0.1 * s) for s in range(3)},

@@ -233,3 +233,13 @@ def test_yaml_off_is_the_choice_not_a_boolean():
     for layer in (yaml.safe_load("blur_handling: off"), yaml.safe_load("frontend: {blur_handling: off}"),
                   parse_set_pairs(["frontend.blur_handling=off"])):
         assert build_config(SlamConfig, layer).frontend.blur_handling == "off"
+
+
+def test_one_value_for_a_tuple_option_is_a_one_element_tuple():
+    # ``--set tracking.iterations=10`` reads as the number 10; it is one element, not a TypeError
+    cfg = build_config(SlamConfig, parse_set_pairs(["tracking.iterations=10", "mapping.bpn_kernel_sizes=3,5",
+                                                        "mapping.bpn_switch_iterations=40"]))
+    assert cfg.tracking.iterations == (10,) and cfg.mapping.bpn_kernel_sizes == (3, 5)
+    assert cfg.mapping.bpn_switch_iterations == (40,)
+    with pytest.raises(ConfigError, match="tracking.iterations"):
+        build_config(SlamConfig, parse_set_pairs(["tracking.iterations=many"]))

@@ -12,6 +12,12 @@ Suites (:data:`SUITES`)
     7-Scenes depth and its ground truth differ in scale by a few per cent (every row, OpenCV's odometry included,
     measures a Sim(3) scale of 1.03–1.05: ``sim3_scale`` in the artefact), which would otherwise add an error
     proportional to the path length to every row alike.
+    ``kitchen-fast`` — *semi-synthetic*: the same real frames at ``stride`` 9 (every ninth frame, 3.3 Hz; 35 output
+    frames over 130–436): the inter-frame motion of a camera moving nine times faster than the recording, exposed
+    for 8 ms outside bursts and for the whole 300 ms output interval in bursts (blur paths up to ~55 px at 320×240).
+    It exists because the ``kitchen`` suite's blur does not limit tracking (its sharp-input control tracks no better
+    than its blurred input, measured: ``reports/bench/slam-kitchen.json``), so no blur handling can show there; here
+    the sharp-input control's ATE is lower than the blurred input's (:func:`targets` checks that first).
     ``demo`` — *synthetic*: the embedded scene along the whole fr1_desk path at 10 Hz with mixed blur and the
     Kinect-like sensor model (:mod:`blurbench.synth.sensor`); loops close on it.
 
@@ -81,12 +87,20 @@ KITCHEN_START = 130
 """First 7-Scenes redkitchen frame of the kitchen suite (the ground truth jumps 3.6 cm in one frame at 121–122)."""
 
 
-def kitchen_synth_config(seed: int, sharp: bool, frames: int | None):
-    """The kitchen suite's synthesis (module docstring); ``sharp``: the control, no exposure."""
+KITCHEN_STRIDES = {"kitchen": (3, 11), "kitchen-fast": (9, 19)}
+"""``(stride, subframes)`` of each 7-Scenes suite: input frames per output frame (a burst frame is exposed for the
+whole output interval, ``stride`` input intervals; the others for 0.25 of an input interval, 8 ms) and the virtual
+sub-frames averaged per exposure."""
+
+
+def kitchen_synth_config(seed: int, sharp: bool, frames: int | None, suite: str = "kitchen"):
+    """The synthesis of a 7-Scenes suite (``kitchen`` or ``kitchen-fast``, module docstring); ``sharp``: the
+    control, no exposure (the same noise)."""
     from ..synth import SynthConfig
 
-    return SynthConfig(subframes=11, exposure=0.0 if sharp else 3.0, exposure_min=0.0 if sharp else 0.25,
-                       schedule="bursts", burst_every=30, burst_length=10, burst_phase=None, stride=3, noise=True,
+    stride, subframes = KITCHEN_STRIDES[suite]
+    return SynthConfig(subframes=subframes, exposure=0.0 if sharp else float(stride), exposure_min=0.0 if sharp else 0.25,
+                       schedule="bursts", burst_every=30, burst_length=10, burst_phase=None, stride=stride, noise=True,
                        seed=seed, start=KITCHEN_START, max_frames=frames, preview=False, workers=2)
 
 
@@ -133,12 +147,35 @@ DEMO_ROWS = (
     _ours("rgb-weighted", "photometric-dominant tracking (depth weight 0.05)", **RGB_WEIGHTED),
     Row("opencv", "opencv", {}, "blurred", "cv2.Odometry RGB-D, chained frame to frame"),
 )
+LEARNED = {"frontend.deblurrer": "learned"}
+"""The learned deblurrer (trained here, :mod:`blurbench.learn.deblur_train`) in place of RL-TV."""
+
+KITCHEN_FAST_ROWS = (
+    _ours("default", "blurbench slam, default configuration"),
+    _ours("off", "--blur-handling off: every frame sharp", blur_handling="off"),
+    _ours("sharp input", "control: the same frames unblurred (same noise)", input="sharp"),
+    _ours("learned deblurrer", "the learned deblurrer instead of RL-TV", **LEARNED),
+    _ours("learned tracked on deblurred", "the learned deblurrer, deblurred frames tracked on its output",
+          track_on="deblurred", **LEARNED),
+    _ours("all", "--blur-handling all: every frame deblurred and mapped as blurry", blur_handling="all"),
+    _ours("rgb-weighted", "photometric-dominant tracking (depth weight 0.05)", **RGB_WEIGHTED),
+    _ours("rgb-weighted off", "photometric-dominant tracking, --blur-handling off", blur_handling="off",
+          **RGB_WEIGHTED),
+    _ours("tracked on deblurred", "deblurred frames tracked on RL-TV's output", track_on="deblurred"),
+    Row("opencv", "opencv", {}, "blurred", "cv2.Odometry RGB-D, chained frame to frame"),
+)
 SUITES: dict[str, Suite] = {
     "kitchen": Suite("kitchen", "semi-synthetic",
                      "7-Scenes redkitchen, real frames 130-439 at 10 Hz (stride 3), 8 ms exposures with bursts of "
                      "100 ms (10 of every 30 input frames), Poisson-Gaussian noise, depth integrated over the exposure;"
                      " ATE after Sim(3) alignment (the data's depth and ground truth differ in scale by a few per cent)",
                      KITCHEN_ROWS, 103, ate="ate_sim3_rmse_m"),
+    "kitchen-fast": Suite("kitchen-fast", "semi-synthetic",
+                          "7-Scenes redkitchen, real frames 130-436 at 3.3 Hz (stride 9: the inter-frame motion of a "
+                          "camera 9x faster than the recording), 8 ms exposures with bursts of 300 ms (the whole "
+                          "output interval; 10 of every 30 input frames), Poisson-Gaussian noise, depth integrated "
+                          "over the exposure; ATE after Sim(3) alignment", KITCHEN_FAST_ROWS, 35,
+                          ate="ate_sim3_rmse_m"),
     "demo": Suite("demo", "synthetic",
                   "the embedded scene, whole fr1_desk path at 10 Hz, mixed blur (exposure uniform in [0, 33 ms]), "
                   "Kinect-like sensor model", DEMO_ROWS, None),
@@ -152,7 +189,7 @@ SUITES: dict[str, Suite] = {
 def make_input(suite: str, seed: int, sharp: bool, work: Path, frames: int | None, width: int, height: int,
                shared: Path | None) -> Path:
     """The synthesized input folder of ``suite`` for ``seed`` (made once, reused)."""
-    if suite == "kitchen":
+    if suite in KITCHEN_STRIDES:
         from ..datasets import open_sequence
         from ..synth import synthesize
 
@@ -163,9 +200,10 @@ def make_input(suite: str, seed: int, sharp: bool, work: Path, frames: int | Non
             raise DataMissingError(f"the kitchen suite needs the 7-Scenes redkitchen frames at {src}",
                                    hint="pass --shared-data DIR with DIR/7scenes_redkitchen (500 frames from "
                                         "andyzeng/tsdf-fusion-python's data/ folder)")
-        out = work / "inputs" / f"kitchen-{'sharp' if sharp else 'blurred'}-s{seed}-{frames or 'all'}"
+        out = work / "inputs" / f"{suite}-{'sharp' if sharp else 'blurred'}-s{seed}-{frames or 'all'}"
         if not (out / "manifest.json").is_file():
-            synthesize(open_sequence(str(src)), kitchen_synth_config(seed, sharp, frames), out, resume=out.exists(),
+            synthesize(open_sequence(str(src)), kitchen_synth_config(seed, sharp, frames, suite), out,
+                       resume=out.exists(),
                        progress=False)
         return out
     if suite == "demo":
@@ -324,7 +362,17 @@ def targets(suite: str, agg: dict[str, dict[str, Any]], results) -> dict[str, An
         return compare(fig(a, f), fig(b, f), _paired(results, a, b, f))
 
     checks: dict[str, Any] = {}
-    if suite == "kitchen":
+    if suite == "kitchen-fast":
+        c = cmp("sharp input", "off", ate)
+        checks["the suite's blur limits tracking: sharp-input control's ATE below off's, beyond the spread"] = (
+            None if c is None else {**c, "ok": bool(c["difference"] < 0 and c["beyond_spread"])})
+        c = cmp("learned deblurrer", "default", ate)
+        checks["ATE learned deblurrer vs RL-TV (default), beyond the spread"] = None if c is None else {
+            **c, "ok": bool(c["difference"] < 0 and c["beyond_spread"])}
+        c = cmp("learned deblurrer", "default", "heldout_psnr_db")
+        checks["held-out PSNR learned deblurrer vs RL-TV (default), beyond the spread"] = None if c is None else {
+            **c, "ok": bool(c["difference"] > 0 and c["beyond_spread"])}
+    if suite in ("kitchen", "kitchen-fast"):
         c = cmp("default", "off", ate)
         checks["ATE default <= 0.9 x off, beyond the spread"] = None if c is None else {
             **c, "ok": bool(c["ratio"] is not None and c["ratio"] <= 0.9 and c["beyond_spread"])}
@@ -372,9 +420,18 @@ def bench_slam(suites: tuple[str, ...] = ("kitchen", "demo"), seeds: int = 3, ro
     shared = Path(shared_data) if shared_data else None
     say = progress or (lambda s: None)
     report: dict[str, Any] = {}
+    unknown = [s for s in suites if s not in SUITES]
+    if unknown:
+        raise ValueError(f"unknown suite {unknown[0]!r} (known: {', '.join(SUITES)})")
+    if rows is not None:
+        known = {r.name for s in suites for r in SUITES[s].rows}
+        missing = [r for r in rows if r not in known]
+        if missing:
+            from ..errors import ConfigError
+
+            raise ConfigError(f"unknown row(s) {', '.join(map(repr, missing))} for suite(s) {', '.join(suites)}; "
+                              f"rows: {', '.join(sorted(known))}")
     for sname in suites:
-        if sname not in SUITES:
-            raise ValueError(f"unknown suite {sname!r} (known: {', '.join(SUITES)})")
         suite = SUITES[sname]
         nframes = (frames or {}).get(sname, suite.default_frames)
         chosen = [r for r in suite.rows if rows is None or r.name in rows]

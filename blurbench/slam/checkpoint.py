@@ -5,7 +5,9 @@ one would have: the frame records, the keyframes (pose, class, frame model, expo
 :class:`~blurbench.slam.keyframes.KeyframeInput` they are rebuilt from with
 :func:`~blurbench.slam.keyframes.build_keyframe`, as in the live loop), the Gaussian map, the pose-graph edges, the
 loops, the router's threshold history, the tracker's last frame, the keyframe policy's wait, the loop detector's
-vocabulary, the mapper's and torch's random states, and the stage timings.
+vocabulary, the mapper's and torch's random states, the stage timings, and with ``mapping.bpn`` the Blur Proposal
+Network's weights and each keyframe's embedding and schedule position (with ``mapping.subframe_poses`` the refined
+exposure start / end poses travel in the frame model's state, beside the tracker's).
 
 - :func:`save_checkpoint` (``system``: a :class:`~blurbench.slam.system.SlamSystem`) — written atomically;
 - :func:`load_checkpoint` — refuses a checkpoint of another sequence, configuration or format.
@@ -51,8 +53,9 @@ def save_checkpoint(system) -> None:
         "keyframes": [{"kf_id": kf.kf_id, "frame_index": kf.frame_index, "T_wc": kf.T_wc,
                        "frame_class": kf.frame_class, "exposure": kf.exposure.detach().cpu(),
                        "exposure_scales": kf.exposure_scales.detach().cpu(),
-                       "subframes": None if not isinstance(kf.model, SubframeModel) else
-                       (kf.model.T_mid_start, kf.model.T_mid_end, kf.model.n_sub),
+                       "subframes": None if not isinstance(kf.model, SubframeModel) else kf.model.state(),
+                       "bpn_embedding": None if kf.bpn_embedding is None else kf.bpn_embedding.detach().cpu(),
+                       "bpn_iterations": kf.bpn_iterations,
                        "input": _input_state(b.kf_inputs[kf.kf_id])}
                       for kf in b.keyframes],
         "records": [dict(r.__dict__) for r in system.records], "loops": b.loops,
@@ -60,6 +63,7 @@ def save_checkpoint(system) -> None:
         "stage_s": system.sw.totals, "mapping_iterations": b.mapper.iterations_done,
         "mapper_rng": b.mapper.rng.getstate(),
         "mapper_torch_rng": b.mapper.torch_gen.get_state(),
+        "bpn": None if b.mapper.bpn is None else {k: v.detach().cpu() for k, v in b.mapper.bpn.state_dict().items()},
         "torch_rng": torch.get_rng_state(),
         "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
         "router": system.router.state_dict() if hasattr(system.router, "state_dict") else None,
@@ -96,6 +100,8 @@ def load_checkpoint(system) -> None:
     b.mapper.iterations_done = int(state["mapping_iterations"])
     b.mapper.rng.setstate(state["mapper_rng"])
     b.mapper.torch_gen.set_state(state["mapper_torch_rng"])
+    if state.get("bpn") is not None:  # the map's Blur Proposal Network (mapping.bpn)
+        b.mapper.bpn_network(device).load_state_dict(state["bpn"])
     b.last_global_map_kf = int(state["last_global_map_kf"])
     if state.get("router") is not None and hasattr(system.router, "load_state_dict"):
         system.router.load_state_dict(state["router"])
@@ -116,6 +122,9 @@ def load_checkpoint(system) -> None:
         kf.model = SubframeModel(*d["subframes"]) if d["subframes"] is not None else SharpFrameModel()
         kf.exposure = d["exposure"].to(device)
         kf.exposure_scales = d.get("exposure_scales", torch.zeros(0, 2, 3)).to(device)
+        emb = d.get("bpn_embedding")
+        kf.bpn_embedding = None if emb is None else emb.to(device)
+        kf.bpn_iterations = int(d.get("bpn_iterations", 0))
         b.restore_keyframe(kf, fr, inp)
     for (i, j, T, info, kind) in state["edges"]:
         b.graph.add_edge(i, j, T, information=info, kind=kind)

@@ -208,8 +208,62 @@ class MappingConfig:
                                        "policy's warm-up) are re-judged at each new keyframe, and those now below "
                                        "the threshold are mapped through their blur model; false: a keyframe keeps "
                                        "the class it was made with")
+    # the Blur Proposal Network (blurbench.slam.bpn; issue 15 part 1). Off by default until the benchmark decides
+    bpn: bool = _f(False, "Blur Proposal Network (BRIEF §4, from BAGS): deblurred and failed keyframes (each virtual "
+                          "sub-frame of a failed one) are compared through a learned per-pixel KxK blur kernel and "
+                          "mask, C_out = (1 − m)·C + m·(C ⊗ h), applied in linear light; one network for the map, "
+                          "an embedding per keyframe; sharp keyframes never. Only the loss sees it: renders and "
+                          "held-out views stay the sharp map")
+    bpn_kernel_sizes: tuple[int, ...] = _f((3, 5, 9), "BPN kernel sizes K (odd, increasing), coarse to fine; the "
+                                                      "kernel is applied at the mapping resolution at every stage")
+    bpn_switch_iterations: tuple[int, ...] = _f((30, 50), "BPN: a keyframe moves to the next kernel size after this "
+                                                          "many mapping iterations with it in the optimised window "
+                                                          "(one entry fewer than bpn_kernel_sizes; authors: 30, 50)")
+    bpn_embedding_dim: int = _f(32, "BPN: length of the learned per-keyframe embedding")
+    bpn_hidden: int = _f(32, "BPN: hidden channels of the network (its width)")
+    bpn_downsample: int = _f(2, "BPN: the network runs at 1/n of the mapping resolution (inputs averaged over n x n "
+                                "pixels), each proposed kernel serving its n x n pixels (the mask upsampled "
+                                "bilinearly); the kernels are applied at the mapping resolution. 1: a kernel per "
+                                "pixel (the BPN's share of a mapping step about 1.5x that of 2, at 160x120)")
+    bpn_frequencies: int = _f(4, "BPN: Fourier frequencies of the pixel-coordinate positional encoding (sin and cos "
+                                 "of 2^k·π·x and 2^k·π·y, k = 0 .. n − 1; 0: none)")
+    bpn_lambda_sparse: float = _f(0.01, "BPN: weight of the mask sparsity loss λ_sparse·mean(m) (BRIEF §4)")
+    lr_bpn: float = _f(5e-3, "BPN: learning rate of the network's weights and the keyframe embeddings")
+    # virtual sub-frame trajectory optimisation (issue 15 part 3)
+    subframe_poses: bool = _f(False, "keyframes mapped through virtual sub-frames also optimise their exposure start "
+                                     "and end poses (an se(3) increment on each, lr_subframe_pose, regularised "
+                                     "towards the tracker's estimate by lambda_subframe_prior), folded back after "
+                                     "each optimisation like the keyframe pose increments; false: the exposure "
+                                     "stays the tracker's")
+    lr_subframe_pose: float = _f(1e-3, "learning rate of the exposure start / end pose increments (se(3): metres, "
+                                       "radians)")
+    lambda_subframe_prior: float = _f(0.01, "weight λ_traj of λ_traj·(‖ξ_start‖² + ‖ξ_end‖²), ξ the twist from the "
+                                            "tracker's exposure start / end pose to the current one (metres, "
+                                            "radians). Small, because a failed keyframe's colour loss weighs only "
+                                            "w_fail: on the demo test (a quarter-length exposure, 150 iterations) "
+                                            "0.01 cuts the start / end pose errors by 63 % / 85 %, 1.0 by only "
+                                            "22 % / 17 %")
 
     def __post_init__(self) -> None:
+        self.bpn_kernel_sizes = tuple(int(k) for k in self.bpn_kernel_sizes)
+        self.bpn_switch_iterations = tuple(int(k) for k in self.bpn_switch_iterations)
+        ks, sw = self.bpn_kernel_sizes, self.bpn_switch_iterations
+        if not ks or any(k < 1 or k % 2 == 0 for k in ks) or any(b <= a for a, b in zip(ks, ks[1:])):
+            raise ConfigError(f"MappingConfig.bpn_kernel_sizes (mapping.bpn_kernel_sizes) must be odd, increasing "
+                              f"sizes >= 1, got {ks}")
+        if len(sw) != len(ks) - 1 or any(s < 0 for s in sw) or any(b < a for a, b in zip(sw, sw[1:])):
+            raise ConfigError(f"MappingConfig.bpn_switch_iterations (mapping.bpn_switch_iterations) must be "
+                              f"{len(ks) - 1} non-decreasing counts >= 0 (one fewer than bpn_kernel_sizes {ks}), "
+                              f"got {sw}")
+        for name in ("bpn_embedding_dim", "bpn_hidden", "bpn_downsample"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"MappingConfig.{name} (mapping.{name}) must be >= 1, got {getattr(self, name)}")
+        for name in ("bpn_frequencies", "bpn_lambda_sparse", "lambda_subframe_prior"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"MappingConfig.{name} (mapping.{name}) must be >= 0, got {getattr(self, name)}")
+        for name in ("lr_bpn", "lr_subframe_pose"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"MappingConfig.{name} (mapping.{name}) must be > 0, got {getattr(self, name)}")
         if self.exposure_model not in EXPOSURE_MODELS:
             raise ConfigError(f"MappingConfig.exposure_model (mapping.exposure_model) must be one of "
                               f"{', '.join(EXPOSURE_MODELS)}, not {self.exposure_model!r}")

@@ -55,7 +55,9 @@ def build_keyframe(kf_id: int, fr: SlamFrame, T_wc: np.ndarray, inp: KeyframeInp
     Failed frames (and, for ``--blur-handling all``, every frame) are mapped through their blur model against the
     observation (failed ones only with ``mapping.fallback``, else through one render); deblurred frames against the
     deblurred image (or through the blur model with ``deblurred_target=blur_model``); sharp frames against the
-    observation. The blur model is :func:`blur_frame_model`."""
+    observation. The blur model is :func:`blur_frame_model`. The Blur Proposal Network (``mapping.bpn``) is not
+    part of the frame model: the mapper puts every keyframe that is not sharp through it
+    (:meth:`~blurbench.slam.mapping.Mapper.uses_bpn`), so a keyframe re-judged blurry gets it too."""
     cls = inp.frame_class
     if cls == "failed":
         blur_model = bool(cfg.mapping.fallback)

@@ -21,14 +21,28 @@ coarser ones). ``exposure = False`` compares the raw render (``a = b = 0``, not 
 render), ``subframe_render`` (any blur-modelled keyframe through virtual sub-frames, or one render at its mid pose;
 both read where keyframes get their frame model, :func:`blurbench.slam.keyframes.blur_frame_model`), ``exposure``,
 ``exposure_model``, ``class_weights`` (``w_class``, or 1 for every keyframe), ``rejudge_keyframes``
-(:meth:`blurbench.slam.backend.MapBackend.reclassify_keyframes`).
+(:meth:`blurbench.slam.backend.MapBackend.reclassify_keyframes`), ``bpn`` and ``subframe_poses`` (below; both off
+by default, and off the mapper runs exactly as before they existed).
 
 **Frame models.** How the map predicts a keyframe's image is the frame's :class:`FrameModel`: a sharp frame is one
 render (:class:`SharpFrameModel`); a frame whose blur is modelled (failed frames, BRIEF §3 / Algorithm 1) is the
 linear-light average of ``N_sub`` virtual sub-frames rendered along the exposure from its start to its end pose
 (:class:`SubframeModel`: the motion model's ``"endpoints"`` instants ``u = linspace(0, 1, N)`` on the path start →
-mid → end, SLERP + lerp, :func:`blurbench.motion.subframe_poses`). A learned per-pixel blur model (the Blur Proposal
-Network) plugs in as another :class:`FrameModel` without touching the mapper.
+mid → end, SLERP + lerp, :func:`blurbench.motion.subframe_poses`).
+
+**Blur Proposal Network** (``mapping.bpn``, :mod:`blurbench.slam.bpn`): for every keyframe that is not sharp
+(deblurred, failed, re-judged) the frame model hands each render — each virtual sub-frame of a failed one, before
+the average — in linear light through the map's one BPN with the keyframe's embedding
+(:attr:`Keyframe.bpn_embedding`), ``(1 − m)·C + m·(C ⊗ h)``, kernel size by the keyframe's iterations so far
+(:attr:`Keyframe.bpn_iterations`, ``bpn_switch_iterations``); the loss gains ``λ_sparse·mean(m)``. The network's
+weights and the window's embeddings are one more Adam group (``lr_bpn``). Sharp keyframes never see it, and the
+written renders are the map's own (the BPN models the camera, not the scene).
+
+**Exposure trajectories** (``mapping.subframe_poses``): a keyframe mapped through virtual sub-frames gets a ``[2, 6]``
+se(3) increment of its exposure start and end cameras (:class:`SubframeModel`), one more Adam group
+(``lr_subframe_pose``) with the prior ``λ_traj·Σ‖ξ_prior + δ‖²`` towards the tracker's estimate
+(``lambda_subframe_prior``, :meth:`SubframeModel.prior_twists`), folded into the model after the optimisation (and
+before each densification) as the keyframe pose increments are.
 
 Densification follows 3D Gaussian Splatting: screen-space positional gradients are accumulated per Gaussian;
 those above a threshold are cloned when small and split in two when large; transparent and huge Gaussians are
@@ -48,8 +62,8 @@ import torch.nn.functional as F
 
 from ..color import srgb_to_linear_torch, linear_to_srgb_torch
 from ..ssim import ssim_torch
-from ..geometry import invert_T
-from ..motion import subframe_poses
+from ..geometry import invert_T, se3_log
+from ..motion import exposure_instants, subframe_poses
 from ..raster import rasterize
 from ..raster.reference import se3_exp_torch
 from .gaussians import GaussianMap
@@ -80,16 +94,26 @@ class Keyframe:
     exposure_scales: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 2, 3))
     """``[S − 1, 2, 3]``: ``exposure_model="per_scale"`` only, the ``(a, b)`` of the coarser scales ``1 .. S − 1``
     of the colour loss (empty otherwise)."""
+    bpn_embedding: torch.Tensor | None = None
+    """``[bpn_embedding_dim]``: the keyframe's Blur Proposal Network embedding (``mapping.bpn``; made at its first
+    optimisation as a blur-modelled keyframe)."""
+    bpn_iterations: int = 0
+    """Mapping iterations run with the keyframe in the window since it got its BPN (the coarse-to-fine schedule)."""
 
 
 class FrameModel(Protocol):
     """Predicts a keyframe's image and depth from the map."""
 
     def predict(self, gmap: GaussianMap, kf: Keyframe, K: torch.Tensor, width: int, height: int,
-                pose_delta: torch.Tensor | None, cfg: MappingConfig) -> tuple[torch.Tensor, torch.Tensor,
-                                                                             torch.Tensor]:
+                pose_delta: torch.Tensor | None, cfg: MappingConfig, blur=None,
+                subframe_delta: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(rgb [H,W,3] sRGB, depth_normalised [H,W] m, alpha [H,W])`` and must keep ``means2d`` reachable
-        through :attr:`last_means2d` for densification."""
+        through :attr:`last_means2d` for densification.
+
+        blur: None, or a callable ``(rgb_linear [H,W,3], depth [H,W]) -> rgb_linear [H,W,3]`` applied to each
+        render in linear light before anything else (the Blur Proposal Network, :mod:`blurbench.slam.bpn`);
+        subframe_delta: None, or ``[2, 6]`` se(3) increments of the exposure start / end poses
+        (:class:`SubframeModel` only)."""
         ...
 
     def poses(self, T_wc: np.ndarray) -> list[np.ndarray]:
@@ -109,10 +133,13 @@ class SharpFrameModel:
 
     last_means2d: torch.Tensor | None = None
 
-    def predict(self, gmap, kf, K, width, height, pose_delta, cfg):
+    def predict(self, gmap, kf, K, width, height, pose_delta, cfg, blur=None, subframe_delta=None):
         out = _render(gmap, kf.T_wc, K, width, height, pose_delta, cfg)
         self.last_means2d = out.means2d
-        return out.rgb, out.depth_normalised, out.alpha
+        if blur is None:
+            return out.rgb, out.depth_normalised, out.alpha
+        rgb = linear_to_srgb_torch(blur(srgb_to_linear_torch(out.rgb.clamp(0, 1)), out.depth_normalised))
+        return rgb, out.depth_normalised, out.alpha
 
     def poses(self, T_wc):
         return [T_wc]
@@ -126,24 +153,71 @@ class SubframeModel:
     T_mid_start, T_mid_end: ``[4, 4]`` the exposure start / end cameras in the keyframe's (mid-exposure) camera
     frame (``T_c_mid_c_start``). The instants are the motion model's ``"endpoints"`` rule (the first and last
     virtual cameras on the exposure's start and end poses, the paper's ``u = linspace(0, 1, N_sub)``; the middle one,
-    for odd ``n_sub``, exactly at the keyframe pose), on the path of :func:`blurbench.motion.subframe_poses`."""
+    for odd ``n_sub``, exactly at the keyframe pose), on the path of :func:`blurbench.motion.subframe_poses`.
+
+    **Exposure-trajectory optimisation** (``mapping.subframe_poses``): ``subframe_delta [2, 6]`` = se(3) increments
+    ``(ξ_s, ξ_e)`` of the start and end cameras, ``T_c_start_c_mid' = exp(ξ_s^) · T_c_start_c_mid`` (the keyframe
+    pose increments' convention). The sub-camera at instant ``u`` gets ``exp((w·ξ)^)`` on its render, with
+    ``w = 1 − 2u`` of ``ξ_s`` before mid-exposure and ``w = 2u − 1`` of ``ξ_e`` after it: exact at the start and end
+    cameras, the correction spread along each half of the path in between, the mid camera untouched (it is the
+    keyframe pose). With a keyframe pose increment too, the two are added (first order). :meth:`fold` writes the
+    increments into ``T_mid_start`` / ``T_mid_end``; ``T_mid_start_prior`` / ``T_mid_end_prior`` keep the tracker's
+    estimate that the prior term pulls towards (:meth:`prior_twists`)."""
 
     last_means2d: torch.Tensor | None = None
 
-    def __init__(self, T_mid_start: np.ndarray, T_mid_end: np.ndarray, n_sub: int = 3):
+    def __init__(self, T_mid_start: np.ndarray, T_mid_end: np.ndarray, n_sub: int = 3,
+                 T_mid_start_prior: np.ndarray | None = None, T_mid_end_prior: np.ndarray | None = None):
         self.T_mid_start = np.asarray(T_mid_start, dtype=np.float64)
         self.T_mid_end = np.asarray(T_mid_end, dtype=np.float64)
         self.n_sub = max(1, int(n_sub))
+        self.T_mid_start_prior = (self.T_mid_start.copy() if T_mid_start_prior is None else
+                                  np.asarray(T_mid_start_prior, dtype=np.float64))
+        self.T_mid_end_prior = (self.T_mid_end.copy() if T_mid_end_prior is None else
+                                np.asarray(T_mid_end_prior, dtype=np.float64))
+
+    def state(self) -> tuple:
+        """What a checkpoint keeps: ``SubframeModel(*state)`` rebuilds the model."""
+        return (self.T_mid_start, self.T_mid_end, self.n_sub, self.T_mid_start_prior, self.T_mid_end_prior)
 
     def poses(self, T_wc):
         sub = subframe_poses(invert_T(self.T_mid_start), invert_T(self.T_mid_end), self.n_sub, "endpoints")
         return [T_wc @ invert_T(T_c_s_c_mid) for T_c_s_c_mid in sub]
 
-    def predict(self, gmap, kf, K, width, height, pose_delta, cfg):
+    def delta_weights(self) -> list[tuple[int, float]]:
+        """Per sub-camera ``(endpoint, w)``: which increment (0 start, 1 end) moves it, by how much (class
+        docstring); ``(0, 0.0)`` for the mid camera."""
+        out = []
+        for u in exposure_instants(self.n_sub, "endpoints"):
+            out.append((0, 1.0 - 2.0 * u) if u < 0.5 else ((1, 2.0 * u - 1.0) if u > 0.5 else (0, 0.0)))
+        return out
+
+    def prior_twists(self) -> np.ndarray:
+        """``[2, 6]``: the twists ``log(T_c_x_c_mid · T_c_x_c_mid,prior⁻¹)`` from the tracker's start / end cameras to
+        the current ones (``x`` = start, end); the increment ``ξ`` adds to them to first order."""
+        return np.stack([se3_log(invert_T(T) @ P) for T, P in ((self.T_mid_start, self.T_mid_start_prior),
+                                                                (self.T_mid_end, self.T_mid_end_prior))])
+
+    def fold(self, subframe_delta: torch.Tensor) -> None:
+        """Write ``subframe_delta [2, 6]`` into the exposure poses (``T_mid_x' = T_mid_x · exp(ξ_x^)⁻¹``) and zero
+        it."""
+        d = subframe_delta.detach().double().cpu()
+        self.T_mid_start = self.T_mid_start @ invert_T(se3_exp_torch(d[0]).numpy())
+        self.T_mid_end = self.T_mid_end @ invert_T(se3_exp_torch(d[1]).numpy())
+        with torch.no_grad():
+            subframe_delta.zero_()
+
+    def predict(self, gmap, kf, K, width, height, pose_delta, cfg, blur=None, subframe_delta=None):
         rgbs, depths, alphas, m2 = [], [], [], []
-        for T in self.poses(kf.T_wc):
-            out = _render(gmap, T, K, width, height, pose_delta, cfg)
-            rgbs.append(srgb_to_linear_torch(out.rgb.clamp(0, 1)))
+        weights = self.delta_weights() if subframe_delta is not None else None
+        for s, T in enumerate(self.poses(kf.T_wc)):
+            pd = pose_delta
+            if weights is not None and weights[s][1] != 0.0:
+                end, w = weights[s]
+                pd = w * subframe_delta[end] if pose_delta is None else pose_delta + w * subframe_delta[end]
+            out = _render(gmap, T, K, width, height, pd, cfg)
+            lin = srgb_to_linear_torch(out.rgb.clamp(0, 1))
+            rgbs.append(lin if blur is None else blur(lin, out.depth_normalised))
             depths.append(out.depth_normalised)
             alphas.append(out.alpha)
             m2.append(out.means2d)
@@ -202,6 +276,42 @@ class Mapper:
         # global one, which a fresh process seeds at random: two runs of one configuration give one map
         self.torch_gen = torch.Generator().manual_seed(int(cfg.seed))
         self.iterations_done = 0
+        self.bpn = None
+        """The map's Blur Proposal Network (:mod:`blurbench.slam.bpn`; built at first use with ``mapping.bpn``)."""
+
+    def bpn_network(self, device):
+        """The map's :class:`~blurbench.slam.bpn.BlurProposalNetwork` (built on ``device`` at the first call, seeded by
+        ``mapping.seed``)."""
+        if self.bpn is None:
+            from .bpn import BlurProposalNetwork
+
+            c = self.cfg
+            self.bpn = BlurProposalNetwork(c.bpn_embedding_dim, c.bpn_hidden, c.bpn_frequencies,
+                                           max(c.bpn_kernel_sizes), seed=c.seed,
+                                           downsample=c.bpn_downsample).to(device)
+        return self.bpn
+
+    def uses_bpn(self, kf: Keyframe) -> bool:
+        """``kf`` is predicted through the BPN: ``mapping.bpn`` on and the keyframe not sharp."""
+        return bool(self.cfg.bpn) and kf.frame_class != "sharp"
+
+    def _bpn_blur(self, kf: Keyframe, iteration: int, masks: list):
+        """The ``blur`` callable of ``kf``'s frame model at this call's ``iteration`` (kernel size from the keyframe's
+        iterations so far); appends each mask to ``masks``."""
+        from .bpn import kernel_size_at
+
+        c = self.cfg
+        net = self.bpn_network(kf.target_rgb.device)
+        if kf.bpn_embedding is None:
+            kf.bpn_embedding = torch.zeros(c.bpn_embedding_dim, device=kf.target_rgb.device)
+        size = kernel_size_at(kf.bpn_iterations + iteration, c.bpn_kernel_sizes, c.bpn_switch_iterations)
+
+        def blur(rgb_linear, depth):
+            out, mask = net.blur(rgb_linear, depth, kf.bpn_embedding, size)
+            masks.append(mask)
+            return out
+
+        return blur
 
     def class_weight(self, frame_class: str) -> float:
         c = self.cfg
@@ -209,10 +319,19 @@ class Mapper:
             return 1.0
         return {"sharp": c.w_sharp, "deblurred": c.w_deblur, "failed": c.w_fail}[frame_class]
 
-    def loss(self, gmap: GaussianMap, kf: Keyframe, pose_delta: torch.Tensor | None):
-        """The per-keyframe loss (module docstring) and the ``means2d`` tensor of the render."""
+    def loss(self, gmap: GaussianMap, kf: Keyframe, pose_delta: torch.Tensor | None,
+             subframe_delta: torch.Tensor | None = None, iteration: int = 0):
+        """The per-keyframe loss (module docstring) and the ``means2d`` tensor of the render. ``subframe_delta``:
+        ``[2, 6]`` exposure start / end increments (``mapping.subframe_poses``); ``iteration``: this optimisation's
+        step (the BPN's coarse-to-fine schedule)."""
         c = self.cfg
-        rgb, depth, _alpha = kf.model.predict(gmap, kf, self.K, self.width, self.height, pose_delta, c)
+        masks: list[torch.Tensor] = []
+        extra = {}
+        if self.uses_bpn(kf):
+            extra["blur"] = self._bpn_blur(kf, iteration, masks)
+        if subframe_delta is not None:
+            extra["subframe_delta"] = subframe_delta
+        rgb, depth, _alpha = kf.model.predict(gmap, kf, self.K, self.width, self.height, pose_delta, c, **extra)
         S = int(c.loss_scales)
         colour, l1 = colour_loss(image_pyramid(rgb, S), image_pyramid(kf.target_rgb, S),
                                  self.scale_exposures(kf) if c.exposure else None, c.ssim_weight)
@@ -223,6 +342,11 @@ class Mapper:
             s = gmap.log_scales
             ratio = torch.exp(s.max(-1).values - s.min(-1).values)
             loss = loss + c.lambda_scale * (ratio - c.max_anisotropy).clamp_min(0).mean()
+        if masks and c.bpn_lambda_sparse > 0:  # the BPN's mask sparsity λ_sparse·mean(m) (over the sub-frames)
+            loss = loss + c.bpn_lambda_sparse * torch.stack([m.mean() for m in masks]).mean()
+        if subframe_delta is not None and c.lambda_subframe_prior > 0:  # towards the tracker's exposure poses
+            r = torch.as_tensor(kf.model.prior_twists(), dtype=subframe_delta.dtype, device=subframe_delta.device)
+            loss = loss + c.lambda_subframe_prior * ((subframe_delta + r) ** 2).sum()
         return loss, kf.model.last_means2d, float(l1.detach())
 
     def scale_exposures(self, kf: Keyframe) -> list[torch.Tensor]:
@@ -259,6 +383,14 @@ class Mapper:
             setattr(gmap, n, t)
         deltas = {kf.kf_id: torch.zeros(6, device=gmap.device, requires_grad=True)
                   for kf in window if opt_poses and kf.kf_id not in fixed}
+        sub_ids = [kf.kf_id for kf in window if c.subframe_poses and isinstance(kf.model, SubframeModel)
+                   and kf.model.n_sub > 1]
+        sub_deltas = {k: torch.zeros(2, 6, device=gmap.device, requires_grad=True) for k in sub_ids}
+        bpn_kfs = [kf for kf in window if self.uses_bpn(kf)]
+        for kf in bpn_kfs:
+            if kf.bpn_embedding is None:
+                kf.bpn_embedding = torch.zeros(c.bpn_embedding_dim, device=gmap.device)
+            kf.bpn_embedding = kf.bpn_embedding.detach().to(gmap.device).requires_grad_(True)
         per_scale = c.exposure_model == "per_scale" and c.loss_scales > 1
         for kf in window:
             kf.exposure = kf.exposure.detach().to(gmap.device).requires_grad_(c.exposure)
@@ -268,14 +400,16 @@ class Mapper:
                 if missing > 0:
                     es = torch.cat([es, torch.zeros(missing, 2, 3, device=gmap.device)])
                 kf.exposure_scales = es[:c.loss_scales - 1].requires_grad_(c.exposure)
-        opt = self._make_optimizer(leaves, window, deltas)
+        opt = self._make_optimizer(leaves, window, deltas, sub_deltas, bpn_kfs)
         grad_acc = torch.zeros(len(gmap), device=gmap.device)
         grad_cnt = torch.zeros(len(gmap), device=gmap.device)
         l1s = []
         for it in range(iterations):
             kf = window[-1] if (it % 2 == 0 or len(window) == 1) else self.rng.choice(window[:-1])
             opt.zero_grad(set_to_none=True)
-            loss, m2, l1 = self.loss(gmap, kf, deltas.get(kf.kf_id))
+            if self.bpn is not None:
+                self.bpn.zero_grad(set_to_none=True)
+            loss, m2, l1 = self.loss(gmap, kf, deltas.get(kf.kf_id), sub_deltas.get(kf.kf_id), it)
             loss.backward()
             opt.step()
             l1s.append(l1)
@@ -285,17 +419,25 @@ class Mapper:
                 grad_cnt += (g > 0).float()
             if c.densify_every and (it + 1) % c.densify_every == 0 and it + 1 < iterations:
                 self._fold_poses(window, deltas)
+                self._fold_subframes(window, sub_deltas)
                 self._densify_and_prune(gmap, grad_acc, grad_cnt)
                 leaves = gmap.params()
                 grad_acc = torch.zeros(len(gmap), device=gmap.device)
                 grad_cnt = torch.zeros(len(gmap), device=gmap.device)
                 deltas = {k: torch.zeros(6, device=gmap.device, requires_grad=True) for k in deltas}
-                opt = self._make_optimizer(leaves, window, deltas)
+                sub_deltas = {k: torch.zeros(2, 6, device=gmap.device, requires_grad=True) for k in sub_deltas}
+                opt = self._make_optimizer(leaves, window, deltas, sub_deltas, bpn_kfs)
         self._fold_poses(window, deltas)
+        self._fold_subframes(window, sub_deltas)
         gmap.set_params({n: t.detach() for n, t in gmap.params().items()})
         for kf in window:
             kf.exposure = kf.exposure.detach()
             kf.exposure_scales = kf.exposure_scales.detach()
+        for kf in bpn_kfs:
+            kf.bpn_embedding = kf.bpn_embedding.detach()
+            kf.bpn_iterations += iterations
+        if self.bpn is not None:
+            self.bpn.zero_grad(set_to_none=True)
         removed = gmap.keep_only(gmap.prune_mask(c.prune_opacity, c.prune_scale_m))
         if frozen is not None:
             gmap.merge(frozen)
@@ -303,7 +445,7 @@ class Mapper:
         return {"iterations": iterations, "l1_first": l1s[0], "l1_last": l1s[-1], "pruned": removed,
                 "gaussians": len(gmap)}
 
-    def _make_optimizer(self, leaves, window, deltas):
+    def _make_optimizer(self, leaves, window, deltas, sub_deltas=None, bpn_kfs=None):
         c = self.cfg
         for n in leaves:
             leaves[n].requires_grad_(True)
@@ -319,7 +461,22 @@ class Mapper:
             groups.append({"params": ex, "lr": c.lr_exposure})
         if deltas:
             groups.append({"params": list(deltas.values()), "lr": c.lr_pose})
+        if sub_deltas:
+            groups.append({"params": list(sub_deltas.values()), "lr": c.lr_subframe_pose})
+        if bpn_kfs:  # the map's one network and the embeddings of the window's blur-modelled keyframes
+            net = self.bpn_network(bpn_kfs[0].target_rgb.device)
+            groups.append({"params": list(net.parameters()) + [kf.bpn_embedding for kf in bpn_kfs],
+                           "lr": c.lr_bpn})
         return torch.optim.Adam(groups, eps=1e-15)
+
+    @staticmethod
+    def _fold_subframes(window, sub_deltas) -> None:
+        """The exposure start / end increments into each keyframe's :class:`SubframeModel`
+        (:meth:`SubframeModel.fold`)."""
+        for kf in window:
+            d = sub_deltas.get(kf.kf_id)
+            if d is not None:
+                kf.model.fold(d)
 
     @staticmethod
     def _fold_poses(window, deltas) -> None:
