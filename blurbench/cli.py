@@ -573,6 +573,22 @@ def cmd_bench_slam(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_detectors(args: argparse.Namespace) -> int:
+    from .slam.detector_bench import QUICK, bench_detectors, format_markdown
+
+    seeds, top, frames = args.seeds, args.top, args.frames
+    if args.quick:  # a smoke run: one seed, the top 2, short input, nothing written unless --out is given
+        seeds, top = QUICK["seeds"], min(top, QUICK["top"])
+        frames = frames or QUICK["frames"].get(args.suite)
+    payload = bench_detectors(args.study, top=top, learned=args.learned, suite=args.suite, seeds=seeds,
+                              frames=frames, threshold_policy=args.threshold_policy, shared_data=args.shared_data,
+                              work=args.work, threads=args.threads, out_dir=args.out,
+                              write=not args.quick or args.out is not None,
+                              progress=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)))
+    print(format_markdown(payload))
+    return 0
+
+
 def cmd_bench_deblur(args: argparse.Namespace) -> int:
     from .slam.deblur_bench import bench_deblur, format_markdown, parse_models, parse_range
 
@@ -1103,6 +1119,43 @@ def build_parser() -> argparse.ArgumentParser:
     bsl.add_argument("--quick", action="store_true",
                      help="smoke run: 1 seed, 30 frames, rows default/off/opencv; writes no artefact")
     bsl.set_defaults(func=cmd_bench_slam)
+    bdt = bsub.add_parser("detectors", help="the study's top detectors (by consistency) and the learned one routed "
+                                            "through blurbench slam: ATE and held-out PSNR per detector, rank "
+                                            "correlation with consistency (writes reports/bench/detectors-slam.json)",
+                          description="Reads a `blurbench rank-metrics` folder (ranking.csv, scores.csv), writes one "
+                                      "detector.json per chosen metric (calibrated on the study's pair scores as "
+                                      "rank-metrics calibrates its winner; learned_cnn, when the study did not score "
+                                      "it, with its sidecar's validation threshold), runs the suite's default and off "
+                                      "rows plus one row per detector on the same frames and seeds (finished runs in "
+                                      "--work are reused), and reports Spearman's rho between consistency and each "
+                                      "SLAM outcome with its exact permutation p-value.")
+    _add_common(bdt)
+    bdt.add_argument("--study", required=True, metavar="DIR",
+                     help="a `blurbench rank-metrics` output folder (the committed one: reports/study)")
+    bdt.add_argument("--top", type=int, default=5, help="the study's top N metrics by consistency (default: 5)")
+    bdt.add_argument("--learned", action=argparse.BooleanOptionalAction, default=True,
+                     help="also route the shipped learned detector learned_cnn (default: on; --no-learned: off)")
+    bdt.add_argument("--suite", default="kitchen-fast", choices=("kitchen", "kitchen-fast", "demo"),
+                     help="the bench slam suite the detectors run on (default: kitchen-fast)")
+    bdt.add_argument("--seeds", type=int, default=3, help="seeds per detector (default: 3)")
+    bdt.add_argument("--frames", type=int, default=None,
+                     help="output frames of the suite's input (default: the suite's, e.g. 35 for kitchen-fast)")
+    bdt.add_argument("--threshold-policy", default=None, choices=("relative", "fixed"),
+                     help="threshold policy of the detector rows (default: the SLAM default, "
+                          "frontend.threshold_policy); the row names carry it when given")
+    bdt.add_argument("--shared-data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
+                     metavar="DIR", help="folder holding 7scenes_redkitchen/ (default: ../shared/data beside the "
+                                         "checkout)")
+    bdt.add_argument("--work", default="out/bench-slam", metavar="DIR",
+                     help="inputs, runs and the detector files (DIR/detectors/); shared with bench slam, finished "
+                          "runs are reused (default: out/bench-slam)")
+    bdt.add_argument("--out", default=None, metavar="DIR",
+                     help="where detectors-slam.json/.md/.png go (default: reports/bench)")
+    bdt.add_argument("--threads", type=int, default=2, help="torch threads per run (default: 2)")
+    bdt.add_argument("--quick", action="store_true",
+                     help="smoke run: 1 seed, the top 2 (+ learned_cnn), 12 kitchen-fast frames; writes no artefact "
+                          "unless --out")
+    bdt.set_defaults(func=cmd_bench_detectors)
     bdb = bsub.add_parser("deblur", help="deblurrers on held-out blurred frames (PSNR / SSIM / ST-LPIPS, time per "
                                          "frame) and chained odometry on their output (writes reports/bench/deblur.json)",
                           description="(a) Quality against the mid-exposure ground truth on the kitchen suite's "

@@ -162,6 +162,12 @@ KITCHEN_FAST_ROWS = (
     _ours("rgb-weighted off", "photometric-dominant tracking, --blur-handling off", blur_handling="off",
           **RGB_WEIGHTED),
     _ours("tracked on deblurred", "deblurred frames tracked on RL-TV's output", track_on="deblurred"),
+    # the map's blur model (issue 15): the default is the paper's system without the BPN and without exposure
+    # trajectory optimisation; these rows add them (the paper's ablation read from the other side)
+    _ours("bpn", "the Blur Proposal Network for non-sharp keyframes", **{"mapping.bpn": True}),
+    _ours("subframe poses", "exposure start / end poses refined through the map", **{"mapping.subframe_poses": True}),
+    _ours("bpn + subframe poses", "both: the paper's full map side", **{"mapping.bpn": True,
+                                                                         "mapping.subframe_poses": True}),
     Row("opencv", "opencv", {}, "blurred", "cv2.Odometry RGB-D, chained frame to frame"),
 )
 SUITES: dict[str, Suite] = {
@@ -411,9 +417,10 @@ def bench_slam(suites: tuple[str, ...] = ("kitchen", "demo"), seeds: int = 3, ro
                frames: dict[str, int | None] | None = None, shared_data: str | Path | None = None,
                work: str | Path | None = None, threads: int | None = 2, width: int = 320, height: int = 240,
                out_dir: str | Path | None = None, write: bool = True,
-               progress: Callable[[str], None] | None = print) -> dict[str, Any]:
+               progress: Callable[[str], None] | None = print, extra_rows: tuple[Row, ...] = ()) -> dict[str, Any]:
     """Run ``suites`` (module docstring) for ``seeds`` seeds; returns ``{suite: payload}`` and, with ``write``,
-    writes each payload as ``slam-<suite>.json`` (+ ``.png``) into ``out_dir`` (default ``reports/bench``)."""
+    writes each payload as ``slam-<suite>.json`` (+ ``.png``) into ``out_dir`` (default ``reports/bench``).
+    ``extra_rows``: rows appended to every suite's (e.g. ``bench detectors``' one row per detector file)."""
     from ..artifacts import write_artifact
 
     work = Path(work) if work else Path("out") / "bench-slam"
@@ -423,8 +430,14 @@ def bench_slam(suites: tuple[str, ...] = ("kitchen", "demo"), seeds: int = 3, ro
     unknown = [s for s in suites if s not in SUITES]
     if unknown:
         raise ValueError(f"unknown suite {unknown[0]!r} (known: {', '.join(SUITES)})")
+    extra_rows = tuple(extra_rows)
+    clash = sorted({r.name for r in extra_rows} & {r.name for s in suites for r in SUITES[s].rows})
+    if clash or len({r.name for r in extra_rows}) != len(extra_rows):
+        from ..errors import ConfigError
+
+        raise ConfigError(f"extra rows must have names of their own: {', '.join(map(repr, clash)) or 'duplicates'}")
     if rows is not None:
-        known = {r.name for s in suites for r in SUITES[s].rows}
+        known = {r.name for s in suites for r in SUITES[s].rows + extra_rows}
         missing = [r for r in rows if r not in known]
         if missing:
             from ..errors import ConfigError
@@ -434,7 +447,7 @@ def bench_slam(suites: tuple[str, ...] = ("kitchen", "demo"), seeds: int = 3, ro
     for sname in suites:
         suite = SUITES[sname]
         nframes = (frames or {}).get(sname, suite.default_frames)
-        chosen = [r for r in suite.rows if rows is None or r.name in rows]
+        chosen = [r for r in suite.rows + extra_rows if rows is None or r.name in rows]
         base: dict[str, Any] = {"width": width, "height": height}
         if threads:
             base["threads"] = threads
