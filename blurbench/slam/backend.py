@@ -9,6 +9,9 @@ the Gaussian map (:mod:`blurbench.slam.gaussians`), the mapper (:mod:`blurbench.
   keyframes, window mapping, loop closure, the periodic global adjustment;
 - :meth:`MapBackend.global_adjustment` — pose graph (when a loop exists), Gaussians moved with their keyframes,
   mapping over all keyframes;
+- :meth:`MapBackend.final_refinement` — the end of a run: the global adjustment's pose graph, then mapping over all
+  keyframes coarse to fine (``final_scales`` stages, :func:`final_stage_plan`), with ``final_refine_failed_poses``
+  the failed keyframes' poses re-estimated through the map, the others' fixed;
 - :meth:`MapBackend.pose_of` — a frame's world pose through the keyframe it was tracked against;
 - :meth:`MapBackend.render` — the map at a pose;
 - :meth:`MapBackend.restore_keyframe` — a checkpointed keyframe back into the graph and the loop detector.
@@ -205,26 +208,80 @@ class MapBackend:
             self.global_adjustment(0 if recent else self.cfg.global_iterations, "loop", records)
             break
 
+    def _pose_graph(self) -> None:
+        """When a loop exists: the pose graph over all keyframes, Gaussians moved with each keyframe's correction."""
+        from .posegraph import relative_corrections
+
+        before = np.stack([kf.T_wc for kf in self.keyframes])
+        if len(self.graph.edges) and any(e.kind == "loop" for e in self.graph.edges):
+            res = self.graph.optimize(fixed=(0,))
+            after = res.T_wc
+            corr = relative_corrections(before, after)
+            self.gmap.apply_pose_corrections({k: corr[k] for k in range(len(self.keyframes))})
+            for k, kf in enumerate(self.keyframes):
+                kf.T_wc = after[k].copy()
+
     def global_adjustment(self, iterations: int, why: str, records: list[FrameRecord]) -> None:
         """Pose graph over all keyframes, Gaussians moved with each keyframe's correction, then mapping
         iterations over all keyframes (random order, poses refined)."""
-        from .posegraph import relative_corrections
-
         with self.sw.time("global"):
             self.reclassify_keyframes(records)
-            before = np.stack([kf.T_wc for kf in self.keyframes])
-            if len(self.graph.edges) and any(e.kind == "loop" for e in self.graph.edges):
-                res = self.graph.optimize(fixed=(0,))
-                after = res.T_wc
-                corr = relative_corrections(before, after)
-                self.gmap.apply_pose_corrections({k: corr[k] for k in range(len(self.keyframes))})
-                for k, kf in enumerate(self.keyframes):
-                    kf.T_wc = after[k].copy()
+            self._pose_graph()
             if iterations > 0:
                 self.mapper.optimize(self.gmap, list(self.keyframes), iterations=iterations)
                 self.last_global_map_kf = len(self.keyframes) - 1
             self._sync_graph()
             log.debug("global adjustment (%s) over %d keyframes", why, len(self.keyframes))
+
+    # ---------------------------------------------------------------------------------------------- the end
+    def final_stages(self) -> list[tuple[int, int]]:
+        """The final refinement's mapping stages ``[(factor, iterations), ...]``, coarse to fine
+        (:func:`final_stage_plan` of ``final_iterations``, ``final_scales``, ``final_scale_fractions``)."""
+        c = self.cfg
+        return final_stage_plan(c.final_iterations, c.final_scales, c.final_scale_fractions)
+
+    def final_refinement(self, records: list[FrameRecord], stages_done: int = 0, after_stage=None) -> None:
+        """The final refinement pass: the global adjustment's pose graph (when a loop exists) and re-judging, then
+        mapping over all keyframes in the stages of :meth:`final_stages`, coarse to fine (each at ``1/factor`` of
+        the mapping resolution: :meth:`Mapper.optimize` ``scale``). With ``final_refine_failed_poses`` the poses of
+        keyframes classed ``failed`` are optimised too (Adam step ``final_lr_pose``), every other keyframe's fixed;
+        their exposure ``(a, b)`` is optimised as every keyframe's is, and with ``mapping.subframe_poses`` the
+        exposure start / end poses of keyframes with virtual sub-frames.
+
+        With ``final_scales = 1`` and ``final_refine_failed_poses`` off this is exactly
+        ``global_adjustment(final_iterations, "final", records)``. ``stages_done``: stages a resumed run finished
+        before its checkpoint (their pose graph and re-judging too: skipped); ``after_stage(n)``: called after the
+        ``n``-th stage while stages remain (the run's checkpoint). The time goes to ``stage_s`` ``global`` (as
+        before) and also ``final``."""
+        c = self.cfg
+        stages = self.final_stages()
+        refine = bool(c.final_refine_failed_poses)
+        t0 = self.sw.totals.get("global", 0.0)
+        try:
+            if stages_done == 0 and len(stages) == 1 and not refine:
+                self.global_adjustment(stages[0][1], "final", records)  # the pass as it was before the options
+                return
+            with self.sw.time("global"):
+                if stages_done == 0:
+                    self.reclassify_keyframes(records)
+                    self._pose_graph()
+                # the poses: as every global adjustment's (mapping.optimize_poses), or only the failed keyframes'
+                failed = {kf.kf_id for kf in self.keyframes if kf.frame_class == "failed"}
+                poses = (dict(optimize_poses=True, fixed_kf_ids={kf.kf_id for kf in self.keyframes} - failed,
+                              lr_pose=c.final_lr_pose) if refine else {})
+                for n, (factor, iterations) in enumerate(stages):
+                    if n < stages_done:
+                        continue
+                    self.mapper.optimize(self.gmap, list(self.keyframes), iterations=iterations, scale=factor,
+                                         **poses)
+                    self.last_global_map_kf = len(self.keyframes) - 1
+                    self._sync_graph()
+                    log.debug("final refinement stage %d/%d at 1/%d, %d iterations, %d failed keyframe pose(s) "
+                              "refined", n + 1, len(stages), factor, iterations, len(failed) if refine else 0)
+                    if after_stage is not None and n + 1 < len(stages):
+                        after_stage(n + 1)
+        finally:
+            self.sw.add("final", self.sw.totals.get("global", 0.0) - t0)
 
     def reclassify_keyframes(self, records: list[FrameRecord]) -> int:
         """Keyframes routed as sharp before the threshold had a history (the relative policy's warm-up) are
@@ -261,6 +318,27 @@ class MapBackend:
         if changed:
             log.info("%d keyframe(s) re-judged blurry: mapped through their blur model from now on", changed)
         return changed
+
+
+def final_stage_plan(iterations: int, scales: int = 1, fractions: tuple[float, ...] | None = None
+                     ) -> list[tuple[int, int]]:
+    """The final refinement's coarse-to-fine stages: ``[(factor, iterations), ...]``, coarsest first, stage ``s``
+    (``0 .. scales − 1``) at ``1/factor = 1/2^(scales − 1 − s)`` of the mapping resolution.
+
+    The rule: stage ``s`` runs ``floor(iterations · f_s)`` iterations, ``f`` = ``fractions`` normalised to sum 1
+    (None: ``1/scales`` each), and the finest stage also the remainder, so the stages add up to ``iterations``.
+    Stages left with no iteration are dropped; ``scales = 1`` is ``[(1, iterations)]``."""
+    S = int(scales)
+    if S < 1:
+        raise ValueError(f"final_stage_plan: scales must be >= 1, got {scales}")
+    if fractions is None:
+        fractions = (1.0,) * S
+    if len(fractions) != S or any(not f > 0 for f in fractions):
+        raise ValueError(f"final_stage_plan: fractions must be {S} positive numbers, got {fractions}")
+    total = float(sum(fractions))
+    n = [int(np.floor(int(iterations) * f / total)) for f in fractions[:-1]]
+    n.append(int(iterations) - sum(n))
+    return [(2 ** (S - 1 - s), k) for s, k in enumerate(n) if k > 0]
 
 
 # -------------------------------------------------------------------------------------------------- parallel mode

@@ -5,7 +5,8 @@ one would have: the frame records, the keyframes (pose, class, frame model, expo
 :class:`~blurbench.slam.keyframes.KeyframeInput` they are rebuilt from with
 :func:`~blurbench.slam.keyframes.build_keyframe`, as in the live loop), the Gaussian map, the pose-graph edges, the
 loops, the router's threshold history, the tracker's last frame, the keyframe policy's wait, the loop detector's
-vocabulary, the mapper's and torch's random states, the stage timings, and with ``mapping.bpn`` the Blur Proposal
+vocabulary, the mapper's and torch's random states, the stage timings, the final refinement's finished stages
+(a checkpoint written between them), and with ``mapping.bpn`` the Blur Proposal
 Network's weights and each keyframe's embedding and schedule position (with ``mapping.subframe_poses`` the refined
 exposure start / end poses travel in the frame model's state, beside the tracker's).
 
@@ -71,6 +72,7 @@ def save_checkpoint(system) -> None:
         "keyframe_policy": system.policy.state_dict(),
         "loop_vocabulary": None if ld is None else (getattr(ld, "_vocab", None), getattr(ld, "_vocab_built_at", 0)),
         "last_global_map_kf": b.last_global_map_kf,
+        "final_stages_done": getattr(system, "final_stages_done", 0),
     }
     with atomic_path(checkpoint_path(system.out)) as tmp:
         torch.save(state, tmp)
@@ -103,6 +105,7 @@ def load_checkpoint(system) -> None:
     if state.get("bpn") is not None:  # the map's Blur Proposal Network (mapping.bpn)
         b.mapper.bpn_network(device).load_state_dict(state["bpn"])
     b.last_global_map_kf = int(state["last_global_map_kf"])
+    system.final_stages_done = int(state.get("final_stages_done", 0))  # stages of the final refinement finished
     if state.get("router") is not None and hasattr(system.router, "load_state_dict"):
         system.router.load_state_dict(state["router"])
     system.policy.load_state_dict(state["keyframe_policy"])

@@ -688,6 +688,30 @@ class SlamConfig:
                                     "the demo: 120 instead cost 0.01 dB of keyframe PSNR with blur handling but "
                                     "0.95 dB with --blur-handling off, whose blurry map needs longer, for 9 % "
                                     "more frames/s)")
+    final_scales: int = _f(1, "final refinement pass, coarse to fine: S stages, the first at 1/2^(S-1) of the "
+                              "mapping resolution (intrinsics scaled; targets in linear light and depth, valid "
+                              "pixels only, downsampled by area means), each next one at twice the size, the last "
+                              "at the mapping resolution (3: 1/4, 1/2, 1); 1: one stage at the mapping resolution "
+                              "(the pass as it was before this option)")
+    final_scale_fractions: tuple[float, ...] | None = _f(None, "final_scales > 1: the share of final_iterations "
+                                                               "each stage gets, coarsest first (final_scales "
+                                                               "positive numbers, normalised to sum 1); stage s "
+                                                               "runs floor(final_iterations x share_s) iterations "
+                                                               "and the finest stage also the remainder, so the "
+                                                               "total is final_iterations; unset: equal shares")
+    final_refine_failed_poses: bool = _f(False, "final refinement pass: the poses of keyframes classed failed "
+                                                "(extrapolated or weakly tracked) are optimised through the map "
+                                                "(Adam step final_lr_pose), with their exposure (a, b) and, with "
+                                                "mapping.subframe_poses, their exposure start / end poses; every "
+                                                "other keyframe's pose stays fixed. Off: the poses as in every "
+                                                "global adjustment (fixed unless mapping.optimize_poses; as before "
+                                                "this option)")
+    final_lr_pose: float = _f(2e-3, "final_refine_failed_poses: Adam step of the failed keyframes' pose increments "
+                                    "(se(3): about metres / radians per iteration). Larger than mapping.lr_pose "
+                                    "(5e-4) because a keyframe is drawn only in a few of the pass's iterations: "
+                                    "on the test scene (demo 64x48, 5 keyframes, 120 iterations, final_scales=3) a "
+                                    "failed keyframe 3.7 cm / 1.5 deg off ends 2.6 cm / 1.6 deg off at 5e-4, "
+                                    "0.8 cm / 0.6 deg at 2e-3")
     loop_closure: bool = _f(True, "detect and close loops (descriptor + geometric verification + pose graph)")
     depth_prior: str | None = _f(None, "ONNX monocular depth network for sequences without depth (metric depth, "
                                        "metres; see blurbench.slam.depth_prior)")
@@ -746,3 +770,24 @@ class SlamConfig:
             raise ConfigError("exposure_fraction must be in [0, 1]")
         if self.heldout_every < 0 or self.heldout_every == 1:
             raise ConfigError("heldout_every must be 0 (none) or at least 2")
+        self._check_final_pass()
+
+    def _check_final_pass(self) -> None:
+        """The final refinement options (``final_scales``, ``final_scale_fractions``, ``final_lr_pose``)."""
+        if self.final_scales < 1:
+            raise ConfigError(f"SlamConfig.final_scales (--final-scales) must be >= 1, got {self.final_scales}")
+        coarsest = min(self.width, self.height) // 2 ** (self.final_scales - 1) // 2 ** (self.mapping.loss_scales - 1)
+        if self.final_scales > 1 and coarsest < 11:  # ssim.SSIM_MIN_SIZE (not imported here: ssim imports torch)
+            raise ConfigError(f"SlamConfig.final_scales (--final-scales) = {self.final_scales} at {self.width}x"
+                              f"{self.height} with mapping.loss_scales={self.mapping.loss_scales}: the coarsest "
+                              f"stage's smallest loss scale would be {coarsest} px on its short side, SSIM needs at "
+                              "least 11; use fewer final scales")
+        fr = self.final_scale_fractions
+        if fr is not None:
+            self.final_scale_fractions = fr = tuple(float(x) for x in fr)
+            if len(fr) != self.final_scales or any(not (x > 0) or x == float("inf") for x in fr):
+                raise ConfigError(f"SlamConfig.final_scale_fractions (--final-scale-fractions) must be "
+                                  f"{self.final_scales} positive finite numbers (one per final_scales stage, "
+                                  f"coarsest first), got {fr}")
+        if not self.final_lr_pose > 0:
+            raise ConfigError(f"SlamConfig.final_lr_pose (--final-lr-pose) must be > 0, got {self.final_lr_pose}")

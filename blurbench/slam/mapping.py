@@ -44,6 +44,14 @@ se(3) increment of its exposure start and end cameras (:class:`SubframeModel`), 
 (``lambda_subframe_prior``, :meth:`SubframeModel.prior_twists`), folded into the model after the optimisation (and
 before each densification) as the keyframe pose increments are.
 
+**Coarse stages** (``Mapper.optimize(..., scale=n)``, the final refinement's coarse-to-fine pass,
+:meth:`blurbench.slam.backend.MapBackend.final_refinement`): the renders at ``W // n x H // n`` with the intrinsics
+of ``n x n`` pixel blocks (:func:`scale_intrinsics`), compared with the targets shrunk by area means
+(:func:`downsample_view`: colour in linear light, depth over valid pixels; :class:`ScaleView`); with
+``exposure_model="per_scale"`` a stage ``2^l`` times smaller starts at the exposure of scale ``l``. ``scale=1`` is
+the mapping resolution, exactly as before. ``optimize``'s ``fixed_kf_ids`` / ``optimize_poses`` / ``lr_pose``
+choose which keyframes' poses are refined and how fast (the final pass: only the failed ones).
+
 Densification follows 3D Gaussian Splatting: screen-space positional gradients are accumulated per Gaussian;
 those above a threshold are cloned when small and split in two when large; transparent and huge Gaussians are
 pruned. New keyframes seed Gaussians where the map is empty or behind the observation
@@ -256,6 +264,58 @@ def colour_loss(renders: list[torch.Tensor], targets: list[torch.Tensor], exposu
     return (terms[0] if len(terms) == 1 else torch.stack(terms).mean()), l1_0
 
 
+def scale_intrinsics(K: torch.Tensor, factor: int) -> torch.Tensor:
+    """``K [3, 3]`` of the camera whose pixels are ``factor x factor`` blocks of ``K``'s (the image shrunk by
+    :func:`downsample_view`): ``f' = f / n``, ``c' = (c + 0.5) / n − 0.5`` (pixel centres at integer coordinates,
+    the rasteriser's convention)."""
+    n = float(factor)
+    out = K.clone()
+    out[0, 0], out[1, 1] = K[0, 0] / n, K[1, 1] / n
+    out[0, 2], out[1, 2] = (K[0, 2] + 0.5) / n - 0.5, (K[1, 2] + 0.5) / n - 0.5
+    return out
+
+
+def downsample_view(rgb: torch.Tensor, depth_m: torch.Tensor, factor: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A keyframe's target at ``1/factor`` of its size by area means over ``factor x factor`` blocks (a trailing
+    partial block dropped: ``H' = H // factor``).
+
+    rgb: ``[H, W, 3]`` sRGB in [0, 1], averaged in linear light; depth_m: ``[H, W]`` metres (0 = invalid), the mean
+    of a block's valid pixels (0 where it has none). Returns ``(rgb [H', W', 3] sRGB, depth_m [H', W'])``;
+    ``factor = 1`` returns the inputs themselves."""
+    n = int(factor)
+    if n == 1:
+        return rgb, depth_m
+    lin = srgb_to_linear_torch(rgb.clamp(0, 1)).permute(2, 0, 1)[None]
+    out_rgb = linear_to_srgb_torch(F.avg_pool2d(lin, n)[0].permute(1, 2, 0))
+    valid = (depth_m > 0).to(depth_m.dtype)[None, None]
+    total = F.avg_pool2d((depth_m * (depth_m > 0))[None, None], n)[0, 0]
+    share = F.avg_pool2d(valid, n)[0, 0]
+    out_depth = torch.where(share > 0, total / share.clamp_min(1e-12), torch.zeros_like(total))
+    return out_rgb, out_depth
+
+
+@dataclass
+class ScaleView:
+    """What the mapper renders and compares at one stage of a coarse-to-fine pass: ``1/factor`` of the mapping
+    resolution (:meth:`Mapper.view_at`)."""
+
+    factor: int
+    level: int
+    """``log2(factor)`` when ``factor`` is a power of two (the per-scale exposure it starts at), else 0."""
+    K: torch.Tensor
+    """``[3, 3]`` scaled intrinsics (:func:`scale_intrinsics`)."""
+    width: int
+    height: int
+    targets: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)
+    """Per keyframe id: ``(rgb [h, w, 3] sRGB, depth_m [h, w])`` (:func:`downsample_view`; filled on first use)."""
+
+    def target(self, kf: "Keyframe") -> tuple[torch.Tensor, torch.Tensor]:
+        t = self.targets.get(kf.kf_id)
+        if t is None:
+            t = self.targets[kf.kf_id] = downsample_view(kf.target_rgb, kf.depth_m, self.factor)
+        return t
+
+
 class Mapper:
     """Optimises a :class:`GaussianMap` over keyframes. Device and dtype follow the map (float32)."""
 
@@ -278,6 +338,26 @@ class Mapper:
         self.iterations_done = 0
         self.bpn = None
         """The map's Blur Proposal Network (:mod:`blurbench.slam.bpn`; built at first use with ``mapping.bpn``)."""
+
+    def view_at(self, factor: int = 1) -> ScaleView | None:
+        """The :class:`ScaleView` at ``1/factor`` of the mapping resolution (``W // factor x H // factor``);
+        None for ``factor = 1`` (the mapping resolution itself, the mapper's own ``K``, ``width``, ``height``)."""
+        from ..errors import ConfigError
+        from ..ssim import SSIM_MIN_SIZE
+
+        n = int(factor)
+        if n < 1:
+            raise ConfigError(f"Mapper.view_at: the downsampling factor must be >= 1, got {factor}")
+        if n == 1:
+            return None
+        w, h = self.width // n, self.height // n
+        coarsest = min(w, h) // 2 ** (int(self.cfg.loss_scales) - 1)
+        if coarsest < SSIM_MIN_SIZE:
+            raise ConfigError(f"a mapping stage at 1/{n} of {self.width}x{self.height} is {w}x{h}; with "
+                              f"mapping.loss_scales={self.cfg.loss_scales} its coarsest scale would be {coarsest} px "
+                              f"on its short side, SSIM needs at least {SSIM_MIN_SIZE} (final_scales too large)")
+        level = n.bit_length() - 1 if n & (n - 1) == 0 else 0
+        return ScaleView(n, level, scale_intrinsics(self.K, n), w, h)
 
     def bpn_network(self, device):
         """The map's :class:`~blurbench.slam.bpn.BlurProposalNetwork` (built on ``device`` at the first call, seeded by
@@ -320,10 +400,11 @@ class Mapper:
         return {"sharp": c.w_sharp, "deblurred": c.w_deblur, "failed": c.w_fail}[frame_class]
 
     def loss(self, gmap: GaussianMap, kf: Keyframe, pose_delta: torch.Tensor | None,
-             subframe_delta: torch.Tensor | None = None, iteration: int = 0):
+             subframe_delta: torch.Tensor | None = None, iteration: int = 0, view: ScaleView | None = None):
         """The per-keyframe loss (module docstring) and the ``means2d`` tensor of the render. ``subframe_delta``:
         ``[2, 6]`` exposure start / end increments (``mapping.subframe_poses``); ``iteration``: this optimisation's
-        step (the BPN's coarse-to-fine schedule)."""
+        step (the BPN's coarse-to-fine schedule); ``view``: render and compare at a coarser stage's resolution
+        (:meth:`view_at`; None: the mapping resolution)."""
         c = self.cfg
         masks: list[torch.Tensor] = []
         extra = {}
@@ -331,12 +412,18 @@ class Mapper:
             extra["blur"] = self._bpn_blur(kf, iteration, masks)
         if subframe_delta is not None:
             extra["subframe_delta"] = subframe_delta
-        rgb, depth, _alpha = kf.model.predict(gmap, kf, self.K, self.width, self.height, pose_delta, c, **extra)
+        if view is None:
+            K, width, height, target, target_depth, level = self.K, self.width, self.height, kf.target_rgb, \
+                kf.depth_m, 0
+        else:
+            (target, target_depth), K, width, height, level = view.target(kf), view.K, view.width, view.height, \
+                view.level
+        rgb, depth, _alpha = kf.model.predict(gmap, kf, K, width, height, pose_delta, c, **extra)
         S = int(c.loss_scales)
-        colour, l1 = colour_loss(image_pyramid(rgb, S), image_pyramid(kf.target_rgb, S),
-                                 self.scale_exposures(kf) if c.exposure else None, c.ssim_weight)
-        valid = kf.depth_m > 0
-        ldepth = (depth - kf.depth_m).abs()[valid].mean() if bool(valid.any()) else rgb.sum() * 0
+        colour, l1 = colour_loss(image_pyramid(rgb, S), image_pyramid(target, S),
+                                 self.scale_exposures(kf, level) if c.exposure else None, c.ssim_weight)
+        valid = target_depth > 0
+        ldepth = (depth - target_depth).abs()[valid].mean() if bool(valid.any()) else rgb.sum() * 0
         loss = self.class_weight(kf.frame_class) * (c.lambda_rgb * colour + c.lambda_depth * ldepth)
         if len(gmap) and c.lambda_scale > 0:
             s = gmap.log_scales
@@ -349,29 +436,39 @@ class Mapper:
             loss = loss + c.lambda_subframe_prior * ((subframe_delta + r) ** 2).sum()
         return loss, kf.model.last_means2d, float(l1.detach())
 
-    def scale_exposures(self, kf: Keyframe) -> list[torch.Tensor]:
-        """The ``[2, 3]`` ``(a, b)`` of each scale of ``kf``'s colour loss (module docstring)."""
+    def scale_exposures(self, kf: Keyframe, level: int = 0) -> list[torch.Tensor]:
+        """The ``[2, 3]`` ``(a, b)`` of each scale of ``kf``'s colour loss (module docstring). ``level``: the
+        render is already ``2^level`` times smaller than the mapping resolution (a coarse stage, :meth:`view_at`);
+        with ``exposure_model="per_scale"`` its scale ``s`` then takes the ``(a, b)`` of scale ``level + s`` (the
+        coarsest one beyond the last)."""
         S = int(self.cfg.loss_scales)
         if self.cfg.exposure_model == "per_scale" and S > 1:
-            return [kf.exposure] + [kf.exposure_scales[s] for s in range(S - 1)]
+            ex = [kf.exposure] + [kf.exposure_scales[s] for s in range(S - 1)]
+            return ex if level == 0 else [ex[min(level + s, S - 1)] for s in range(S)]
         return [kf.exposure] * S
 
     def optimize(self, gmap: GaussianMap, window: list[Keyframe], iterations: int | None = None,
-                 fixed_kf_ids: set[int] | None = None, optimize_poses: bool | None = None) -> dict:
+                 fixed_kf_ids: set[int] | None = None, optimize_poses: bool | None = None, scale: int = 1,
+                 lr_pose: float | None = None) -> dict:
         """Run ``iterations`` steps over ``window`` (newest last). Keyframes in ``fixed_kf_ids`` (default: the
-        first keyframe of the whole map, id 0) keep their pose. Returns statistics."""
+        first keyframe of the whole map, id 0) keep their pose; the others' poses are refined when
+        ``optimize_poses`` (default ``mapping.optimize_poses``), with Adam step ``lr_pose`` (default
+        ``mapping.lr_pose``). ``scale``: render and compare at ``1/scale`` of the mapping resolution (a coarse
+        stage: :meth:`view_at`; 1: the mapping resolution). Returns statistics."""
         c = self.cfg
         iterations = c.iterations if iterations is None else int(iterations)
         if not window or len(gmap) == 0 or iterations <= 0:
             return {"iterations": 0}
         opt_poses = c.optimize_poses if optimize_poses is None else optimize_poses
         fixed = {0} if fixed_kf_ids is None else set(fixed_kf_ids)
+        view = self.view_at(scale)
+        K, width, height = (self.K, self.width, self.height) if view is None else (view.K, view.width, view.height)
         # only the Gaussians the window's views can see take part (a local map): the others would get no gradient
         # but cost projection, autograd and Adam time every iteration; they are put back afterwards
         frozen = None
         if c.local_map:
             poses = [T for kf in window for T in kf.model.poses(kf.T_wc)]
-            vis = gmap.visible_mask(poses, self.K, self.width, self.height, c.near, c.far)
+            vis = gmap.visible_mask(poses, K, width, height, c.near, c.far)
             if not bool(vis.all()):
                 frozen = gmap.split_off(vis)
         if len(gmap) == 0:
@@ -400,7 +497,7 @@ class Mapper:
                 if missing > 0:
                     es = torch.cat([es, torch.zeros(missing, 2, 3, device=gmap.device)])
                 kf.exposure_scales = es[:c.loss_scales - 1].requires_grad_(c.exposure)
-        opt = self._make_optimizer(leaves, window, deltas, sub_deltas, bpn_kfs)
+        opt = self._make_optimizer(leaves, window, deltas, sub_deltas, bpn_kfs, lr_pose)
         grad_acc = torch.zeros(len(gmap), device=gmap.device)
         grad_cnt = torch.zeros(len(gmap), device=gmap.device)
         l1s = []
@@ -409,7 +506,7 @@ class Mapper:
             opt.zero_grad(set_to_none=True)
             if self.bpn is not None:
                 self.bpn.zero_grad(set_to_none=True)
-            loss, m2, l1 = self.loss(gmap, kf, deltas.get(kf.kf_id), sub_deltas.get(kf.kf_id), it)
+            loss, m2, l1 = self.loss(gmap, kf, deltas.get(kf.kf_id), sub_deltas.get(kf.kf_id), it, view)
             loss.backward()
             opt.step()
             l1s.append(l1)
@@ -426,7 +523,7 @@ class Mapper:
                 grad_cnt = torch.zeros(len(gmap), device=gmap.device)
                 deltas = {k: torch.zeros(6, device=gmap.device, requires_grad=True) for k in deltas}
                 sub_deltas = {k: torch.zeros(2, 6, device=gmap.device, requires_grad=True) for k in sub_deltas}
-                opt = self._make_optimizer(leaves, window, deltas, sub_deltas, bpn_kfs)
+                opt = self._make_optimizer(leaves, window, deltas, sub_deltas, bpn_kfs, lr_pose)
         self._fold_poses(window, deltas)
         self._fold_subframes(window, sub_deltas)
         gmap.set_params({n: t.detach() for n, t in gmap.params().items()})
@@ -445,7 +542,7 @@ class Mapper:
         return {"iterations": iterations, "l1_first": l1s[0], "l1_last": l1s[-1], "pruned": removed,
                 "gaussians": len(gmap)}
 
-    def _make_optimizer(self, leaves, window, deltas, sub_deltas=None, bpn_kfs=None):
+    def _make_optimizer(self, leaves, window, deltas, sub_deltas=None, bpn_kfs=None, lr_pose=None):
         c = self.cfg
         for n in leaves:
             leaves[n].requires_grad_(True)
@@ -460,7 +557,7 @@ class Mapper:
                 ex += [kf.exposure_scales for kf in window]
             groups.append({"params": ex, "lr": c.lr_exposure})
         if deltas:
-            groups.append({"params": list(deltas.values()), "lr": c.lr_pose})
+            groups.append({"params": list(deltas.values()), "lr": c.lr_pose if lr_pose is None else float(lr_pose)})
         if sub_deltas:
             groups.append({"params": list(sub_deltas.values()), "lr": c.lr_subframe_pose})
         if bpn_kfs:  # the map's one network and the embeddings of the window's blur-modelled keyframes

@@ -20,7 +20,8 @@ Per frame ``t`` (processing resolution, :class:`~blurbench.slam.frames.FrameLoad
 5. **Map back end** (:mod:`blurbench.slam.backend`): a new keyframe seeds Gaussians where the map is empty, joins
    the pose graph with an odometry edge, the sliding mapping window and the loop detector; verified loops run the
    pose graph, move every keyframe's Gaussians with its correction and adjust the map over all keyframes (also
-   every ``global_every`` keyframes); a final refinement pass ends the run.
+   every ``global_every`` keyframes); a final refinement pass ends the run (coarse to fine with ``final_scales``;
+   with ``final_refine_failed_poses`` the failed keyframes' poses re-estimated through the map).
 
 ``mode=parallel`` runs stage 5 in its own worker thread (:class:`~blurbench.slam.backend.BackendWorker`, fed by a
 queue of keyframes; the rule of what the front end reads of it is in :mod:`blurbench.slam.backend`); checkpoints,
@@ -171,6 +172,9 @@ class SlamSystem:
         self.records: list[FrameRecord] = []
         self.next = 0
         self.wall_s = 0.0
+        self.final_stages_done = 0
+        """Stages of the final refinement finished (a checkpoint written between them holds it)."""
+        self._final_checkpoint = False
         self.last_frame = None
         """The :class:`~blurbench.slam.frames.SlamFrame` of the last processed frame (what a viewer shows)."""
         self.view = ViewerHook(viewer, self)
@@ -382,7 +386,7 @@ class SlamSystem:
                 w.close()
                 torch.set_num_threads(main_threads)  # the final refinement has the cores to itself
             if self.cfg.final_iterations:
-                self.backend.global_adjustment(self.cfg.final_iterations, "final", self.records)
+                self._final_refinement(t_start)
         except KeyboardInterrupt:
             interrupted = True
             log.warning("interrupted at frame %d: writing a checkpoint and the results so far", self.next)
@@ -397,7 +401,7 @@ class SlamSystem:
                 torch.set_num_threads(main_threads)
             raise
         self.wall_s = time.perf_counter() - t_start
-        if interrupted:
+        if interrupted and not self._final_checkpoint:  # (one written in the final pass holds its last whole stage)
             save_checkpoint(self)
         metrics = self.outputs.write(self.backend, self.records, dict(
             wall_s=self.wall_s, stage_s=self.sw.totals, detector=self.detector,
@@ -409,6 +413,25 @@ class SlamSystem:
                             metrics, interrupted)
         self.view.end(result)
         return result
+
+    def _final_refinement(self, t_start: float) -> None:
+        """The back end's final refinement (:meth:`MapBackend.final_refinement`). With ``checkpoint_every`` it writes a
+        checkpoint before the pass and after each of its stages but the last (``final_scales > 1``), and an
+        interruption keeps the last of them rather than a half-refined map: a resumed run goes on from the stage
+        after it, as an uninterrupted one would."""
+        c = self.cfg
+
+        def checkpoint(n: int) -> None:
+            self.final_stages_done = n
+            self.wall_s = time.perf_counter() - t_start
+            save_checkpoint(self)
+
+        if c.checkpoint_every:
+            if self.final_stages_done == 0:
+                checkpoint(0)
+            self._final_checkpoint = True
+        self.backend.final_refinement(self.records, self.final_stages_done,
+                                      checkpoint if c.checkpoint_every else None)
 
     def _drain_interrupted(self, w: BackendWorker) -> None:
         """Ctrl-C in parallel mode: map the queued keyframes so the checkpoint and the results are whole; a second
