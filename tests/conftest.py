@@ -58,3 +58,15 @@ def _write_arc_trajectory(path: Path, n: int, noise_m: float, seed: int) -> None
 def write_arc_trajectory():
     """``write(path, n, noise_m, seed)``: a small synthetic TUM trajectory (see :func:`_write_arc_trajectory`)."""
     return _write_arc_trajectory
+
+
+@pytest.fixture()
+def one_torch_thread():
+    """Small tensors: one torch thread is several times faster than two on a loaded two-core machine (restored
+    afterwards). Use with ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

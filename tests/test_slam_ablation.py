@@ -19,13 +19,7 @@ from blurbench.slam.mapping import (Keyframe, Mapper, SharpFrameModel, SubframeM
                                     image_pyramid)
 
 W, H = 64, 48
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one torch thread is several times faster than two on a loaded two-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 SWITCHES = {"fallback": "false", "subframe_render": "false", "exposure": "false", "exposure_model": "per_scale",

@@ -29,12 +29,7 @@ FAILED = 8  # the failed keyframe (the middle one: drawn as often as the others,
 PERTURB = np.array([0.03, -0.02, 0.01, 0.02, -0.015, 0.01])  # se(3): 3.7 cm and 1.5° off the true pose
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

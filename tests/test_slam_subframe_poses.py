@@ -28,12 +28,7 @@ XI_END = np.array([0.05, -0.01, 0.01, 0.0, -0.02, 0.0])
 FROZEN = dict(lr_means=0.0, lr_quats=0.0, lr_log_scales=0.0, lr_opacity=0.0, lr_colors=0.0)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
