@@ -648,10 +648,11 @@ class SlamConfig:
                                     "to the last keyframe from that pose (a short baseline keeps the first "
                                     "guess in the basin of convergence)")
     track_on: str = _f("observed", "image deblurred frames are tracked with, and tracked against as keyframes: "
-                                   "observed (the blurry frame itself; default: measured on the demo, ATE "
-                                   "0.0029 vs 0.0102 cm, because the classical deblurrer's ringing misleads the "
-                                   "photometric term more than the blur does; see `blurbench bench slam`) or "
-                                   "deblurred (the deblurrer's output, as in the paper; mapping uses it either way)",
+                                   "observed (the blurry frame itself; default: on bench slam's kitchen-fast suite, "
+                                   "3 seeds, tracking on RL-TV's output raised the ATE on every seed, +0.1 to "
+                                   "+1.2 cm, and on the learned deblurrer's it was mixed, -1.4 to +0.5 cm, both "
+                                   "rendering held-out views 0.6-1.8 dB worse: reports/bench/slam-kitchen-fast.json) "
+                                   "or deblurred (the deblurrer's output, as in the paper; mapping uses it either way)",
                            choices=TRACK_ON)
     blur_aware_tracking: bool = _f(True, "blurry frames: after the plain alignment, re-blur the keyframe with the "
                                          "camera motion of each exposure in exposure_candidates and align to it; the "
