@@ -17,7 +17,8 @@ Suites (:data:`SUITES`)
     for 8 ms outside bursts and for the whole 300 ms output interval in bursts (blur paths up to ~55 px at 320×240).
     It exists because the ``kitchen`` suite's blur does not limit tracking (its sharp-input control tracks no better
     than its blurred input, measured: ``reports/bench/slam-kitchen.json``), so no blur handling can show there; here
-    the sharp-input control's ATE is lower than the blurred input's (:func:`targets` checks that first).
+    the sharp-input control renders held-out views better on every seed and tracks better on two of three
+    (``reports/bench/slam-kitchen-fast.json``); whether that exceeds the spread is the first of its :func:`targets`.
     ``demo`` — *synthetic*: the embedded scene along the whole fr1_desk path at 10 Hz with mixed blur and the
     Kinect-like sensor model (:mod:`blurbench.synth.sensor`); loops close on it.
 
@@ -99,8 +100,8 @@ def kitchen_synth_config(seed: int, sharp: bool, frames: int | None, suite: str 
     from ..synth import SynthConfig
 
     stride, subframes = KITCHEN_STRIDES[suite]
-    return SynthConfig(subframes=subframes, exposure=0.0 if sharp else float(stride), exposure_min=0.0 if sharp else 0.25,
-                       schedule="bursts", burst_every=30, burst_length=10, burst_phase=None, stride=stride, noise=True,
+    return SynthConfig(subframes=subframes, exposure=0.0 if sharp else float(stride),
+                       exposure_min=0.0 if sharp else 0.25, schedule="bursts", burst_every=30, burst_length=10, burst_phase=None, stride=stride, noise=True,
                        seed=seed, start=KITCHEN_START, max_frames=frames, preview=False, workers=2)
 
 
