@@ -720,6 +720,10 @@ def _add_training_options(p, steps: int, batch: int, crop: int, lr: float, item:
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt (same settings and data)")
 
 
+SHARED_DATA_DEFAULT = str(Path(__file__).resolve().parents[2] / "shared" / "data")
+"""``../shared/data`` beside the checkout: the default ``--shared-data`` of the benchmark commands."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     # only torch-free modules here (config dataclasses, DemoInput): `blurbench --help` must start fast; each command
     # imports what it needs when it runs (tests/test_cli_startup.py)
@@ -1104,7 +1108,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="which suite (default: all)")
     bsl.add_argument("--seeds", type=int, default=3, help="seeds per row (default: 3)")
     bsl.add_argument("--rows", default=None, metavar="A,B,...", help="only these rows (default: every row)")
-    bsl.add_argument("--shared-data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
+    bsl.add_argument("--shared-data", default=SHARED_DATA_DEFAULT,
                      metavar="DIR", help="folder holding 7scenes_redkitchen/ (default: ../shared/data beside the "
                                          "checkout)")
     bsl.add_argument("--kitchen-frames", type=int, default=None,
@@ -1143,7 +1147,7 @@ def build_parser() -> argparse.ArgumentParser:
     bdt.add_argument("--threshold-policy", default=None, choices=("relative", "fixed"),
                      help="threshold policy of the detector rows (default: the SLAM default, "
                           "frontend.threshold_policy); the row names carry it when given")
-    bdt.add_argument("--shared-data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
+    bdt.add_argument("--shared-data", default=SHARED_DATA_DEFAULT,
                      metavar="DIR", help="folder holding 7scenes_redkitchen/ (default: ../shared/data beside the "
                                          "checkout)")
     bdt.add_argument("--work", default="out/bench-slam", metavar="DIR",
@@ -1184,7 +1188,7 @@ def build_parser() -> argparse.ArgumentParser:
     bdb.add_argument("--min-blur-px", type=float, default=1.0, metavar="PX",
                      help="quality: only frames whose recorded mean blur path at 320x240 is at least PX pixels "
                           "(default: 1)")
-    bdb.add_argument("--shared-data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
+    bdb.add_argument("--shared-data", default=SHARED_DATA_DEFAULT,
                      metavar="DIR", help="folder holding 7scenes_redkitchen/ and gopro_pairs/ (default: ../shared/data "
                                          "beside the checkout)")
     bdb.add_argument("--work", default="out/bench-slam", metavar="DIR",
@@ -1242,7 +1246,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(td)
     td.add_argument("--out", default="out/train-detector", metavar="DIR",
                     help="output folder (default: out/train-detector; rerun with --resume to continue)")
-    td.add_argument("--shared-data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
+    td.add_argument("--shared-data", default=SHARED_DATA_DEFAULT,
                     metavar="DIR", help="folder holding 7scenes_redkitchen/ and the held-out sources (default: "
                                         "../shared/data beside the checkout)")
     _add_training_options(td, steps=3000, batch=16, crop=128, lr=2e-3, item="pairs")
@@ -1292,7 +1296,7 @@ def build_parser() -> argparse.ArgumentParser:
     tdb.add_argument("--data", default=None, metavar="DIR",
                      help="folder of the synthesized training sets, built there when missing and reused (share it "
                           "between runs of different --target; default: OUT/data)")
-    tdb.add_argument("--shared-data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"),
+    tdb.add_argument("--shared-data", default=SHARED_DATA_DEFAULT,
                      metavar="DIR", help="folder holding 7scenes_redkitchen/ (default: ../shared/data beside the "
                                          "checkout)")
     _add_training_options(tdb, steps=2000, batch=8, crop=64, lr=1e-3, item="crops",
