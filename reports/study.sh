@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # The blur-detector study on the data at hand, reproducibly: build the graded pair datasets, collect every real
-# labelled source, rank the offline panel and compute the detector-user statistics, write reports/study/.
+# labelled source, rank the offline panel and the learned detector, compute the detector-user statistics, write reports/study/.
 # Run from the repository root after ./run.sh setup. The graded grid is 6 amounts x 3 types x 4 sensor conditions
 # (72 combinations): the 500 bundled 7-Scenes frames at stride 5 from frame 8 give 99 pairs (N_7SCENES caps them),
 # the demo 72; with them 32 Levin pairs, the GoPro pair, 15 real blurry photographs and the labelled TUM frames.
-# Measured on 2 cores (2026-12-20): 3 min 13 s for the whole script, the offline panel. N_7SCENES, N_DEMO, METRICS:
+# Measured on 2 cores (2026-12-20): 3 min 13 s for the whole script (2026-12-21, scores cached: 13 s). N_7SCENES, N_DEMO, METRICS:
 # smaller smoke runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -15,10 +15,14 @@ WORK=${WORK:-out/study}
 OUT=${OUT:-reports/study}
 N_7SCENES=${N_7SCENES:-288}   # pairs per graded set (a smoke test may lower them; the committed study uses these)
 N_DEMO=${N_DEMO:-72}
-METRICS=${METRICS:-}          # empty: the whole offline panel
+METRICS=${METRICS:-}          # empty: the whole offline panel and the learned detector (learned_cnn)
 AMOUNTS=0.5,1,2,4,8,16            # blur-path length (motion) / mean circle-of-confusion radius (defocus), pixels
 CONDITIONS=clean,noise,jpeg,noise+jpeg   # applied to the sharp and the blurry image of a pair alike
 mkdir -p "$WORK"
+if [ -z "$METRICS" ]; then
+  METRICS=$($PY -c "from blurbench.metrics.scoring import offline_panel; \
+print(','.join(offline_panel() + ['learned_cnn']))")
+fi
 # 1. semi-synthetic, the paper's recipe at graded amounts: real 7-Scenes RGB-D frames, 17 sub-frames re-projected
 #    and averaged in linear light over an exposure scaled to each blur-path length; defocus by the thin lens with
 #    the f-number solved for each radius; the mid-exposure (real) frame is the sharp reference
@@ -50,4 +54,4 @@ $BB -q rank-metrics --pairs "$WORK/7scenes-graded" --pairs "$WORK/demo-graded" -
   --pairs "$SHARED/levin09_camera_shake" \
   --labels "blurry=$SHARED/gopro_blurry_examples/blur_lin" --labels "blurry=$SHARED/gopro_blurry_examples/blur_gamma" \
   --labels "blurry=$SHARED/levin09_camera_shake/real_blurry_no_reference" \
-  --labels "$WORK/tum_fr3_office_labels.csv" ${METRICS:+--metrics "$METRICS"} --workers 2 --out "$OUT"
+  --labels "$WORK/tum_fr3_office_labels.csv" --metrics "$METRICS" --workers 2 --out "$OUT"

@@ -117,7 +117,8 @@ def test_slam_list_options_covers_every_nested_option():
         assert obj_new == obj_old and type(obj_new) is type(obj_old), (k, e["default"], obj_old)
         if "choices" in f.metadata:
             assert f"one of: {'|'.join(f.metadata['choices'])}" in e["type"], k
-            assert getattr(cls(), f.name) in f.metadata["choices"], k  # the default is one of them
+            # the default is one of them (or unset: taken from elsewhere, which its help says)
+            assert getattr(cls(), f.name) in f.metadata["choices"] + (None,), k
     assert entries["tracking.kernel"]["type"] == "str, one of: huber|student_t"
     assert entries["tracking.iterations"] == {**entries["tracking.iterations"], "type": "tuple[int, ...]",
                                               "default": "10,15,20"}

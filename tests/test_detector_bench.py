@@ -133,13 +133,12 @@ def test_detector_files_carry_the_studys_figures_and_validate(tmp_path):
     assert len({p.name for p in paths}) == 3 and paths[0].name.startswith("tenv-")
 
 
-def test_the_committed_studys_winner_is_rebuilt_as_rank_metrics_wrote_it(tmp_path):
+def test_the_committed_studys_detector_is_rebuilt_as_rank_metrics_wrote_it(tmp_path):
     study = REPO / "reports" / "study"
     ref = DetectorFile.load(study / "detector.json")
     st = D.read_study(study)
-    if st.ranking[0]["metric"] != ref.metric:
-        pytest.skip("reports/study's detector.json is not its ranking's top-1 (hand-edited study)")
-    mine = D.study_detectors(st, top=1, learned=False)[0].file
+    rank = next(k for k, r in enumerate(st.ranking, start=1) if r["metric"] == ref.metric)
+    mine = D._from_study(st, ref.metric, rank).file
     assert (mine.metric, mine.threshold, mine.calibration, mine.consistency, mine.accuracy, mine.data) == (
         ref.metric, ref.threshold, ref.calibration, ref.consistency, ref.accuracy, ref.data)
     assert mine.created == ref.created  # the study's time: the file's bytes do not change between invocations

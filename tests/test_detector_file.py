@@ -27,7 +27,9 @@ def test_committed_detectors_round_trip_unchanged(path):
     text = path.read_text()
     d = DetectorFile.load(path)
     assert d.to_json() == text  # byte for byte: same keys, order, numbers, indentation, trailing newline
-    assert d.metric == "s3" and not d.lower_better and d.blurry_when == "below"
+    committed = json.loads(text)
+    assert d.metric == committed["metric"] and d.blurry_when == ("above" if d.lower_better else "below")
+    assert d.threshold_policy == committed["threshold_policy"] and d.selection == committed["selection"]
     assert d.rule == json.loads(text)["rule"] and d.calibration.pairs == json.loads(text)["calibration"]["pairs"]
 
 

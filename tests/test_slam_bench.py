@@ -136,3 +136,21 @@ def test_a_tiny_benchmark_run_resumes_and_writes_its_artefact(tmp_path, monkeypa
 def test_an_isolated_run_reports_the_childs_error_instead_of_hanging(tmp_path):
     res = B.run_isolated("opencv", str(tmp_path / "no-such-sequence"), str(tmp_path / "out"), {})
     assert set(res) == {"error"} and "no-such-sequence" in res["error"]
+
+
+def test_a_new_default_detector_reruns_the_rows_that_use_it_and_only_those(monkeypatch, tmp_path):
+    """The run key carries the committed detector file's SHA-256 for rows routed by it (default options, our system,
+    blur_handling detector): a new study result cannot be answered by runs made with the old one."""
+    from blurbench.slam import bench as B
+    from blurbench.slam import frontend as FE
+
+    det = tmp_path / "detector.json"
+    det.write_text(FE._REPO_DETECTOR.read_text())
+    monkeypatch.setattr(FE, "_REPO_DETECTOR", det)
+    rows = {"default": B.Row("default", "ours"), "off": B.Row("off", "ours", {"blur_handling": "off"}),
+            "own": B.Row("own", "ours", {"frontend.detector": "x.json"}), "cv": B.Row("opencv", "opencv")}
+    before = {k: B._run_key(r, tmp_path, {"width": 320}, 0) for k, r in rows.items()}
+    det.write_text(det.read_text().replace("}", ', "created": "another study"}', 1))
+    after = {k: B._run_key(r, tmp_path, {"width": 320}, 0) for k, r in rows.items()}
+    assert before["default"] != after["default"]
+    assert all(before[k] == after[k] for k in ("off", "own", "cv"))

@@ -191,7 +191,7 @@ def test_repository_configs_still_build():
 # the values the Router got from SlamSystem before the front end became a section of SlamConfig (captured from the
 # code as it was: FrontendConfig filled field by field in SlamSystem.__init__; its exposure_fraction, 0.5, was never
 # read by the Router and is gone)
-_BEFORE = dict(threshold_policy="relative", relative_ratio=0.8, relative_window=30, relative_percentile=90.0,
+_BEFORE = dict(threshold_policy=None, relative_ratio=None, relative_window=30, relative_percentile=None,
                relative_warmup=5, fail_fraction=0.45 / 0.81, fail_score=None, max_laplacian_ratio=0.99,
                success_test="robust", success_sigma_px=2.0, robust_max_ratio=0.9, deblurrer="richardson_lucy",
                blur_samples=None, max_blur_samples=25, device="cpu")
@@ -214,7 +214,11 @@ def test_slam_system_builds_the_router_as_before(layer, mode, tmp_path):
     for k, v in _BEFORE.items():
         assert getattr(fe, k) == pytest.approx(v) if isinstance(v, float) else getattr(fe, k) == v, k
     assert (fe.richardson_lucy.iterations, fe.richardson_lucy.tv_weight, fe.onnx.path) == (20, 0.002, None)
-    assert {k: getattr(r.policy, k) for k in _BEFORE_POLICY} == _BEFORE_POLICY
+    # the policy: without a detector the documented defaults; with one, its file's (the study's choice)
+    want = dict(_BEFORE_POLICY)
+    if mode == "detector" and (r.detector.recommended_policy or {}).get("name") == "relative":
+        want.update(ratio=r.detector.recommended_policy["ratio"], percentile=r.detector.recommended_policy["percentile"])
+    assert {k: getattr(r.policy, k) for k in want} == want
     if mode == "off":
         assert r.deblurrer is None and r.detector is None
     else:

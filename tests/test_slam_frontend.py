@@ -18,7 +18,8 @@ from blurbench.metrics import MetricUnavailable
 from blurbench.slam import deblur as D
 from blurbench.slam import frontend as FE
 from blurbench.motion import exposure_poses
-from blurbench.slam.frontend import Detector, FrontendConfig, RelativeThreshold, Router, deblur_failed, laplacian_ratio
+from blurbench.slam.frontend import (Detector, FrontendConfig, RelativeThreshold, Router, deblur_failed, laplacian_ratio,
+                                     scaled_toward_zero)
 
 ROOT = FE._REPO_DETECTOR.parents[2]
 
@@ -108,12 +109,21 @@ def test_lower_is_better_detector_normalises_polarity():
 # -- routing --------------------------------------------------------------------------------------------------------
 
 
+S3_THRESHOLD = 0.3342000825986075
+"""The first study's S3 threshold: the routing tests use that detector at its fixed threshold (what they check is
+the routing, not the committed detector, whose threshold policy is relative: see the policy tests below)."""
+
+
+def _s3(threshold: float = S3_THRESHOLD) -> Detector:
+    return Detector("s3", False, threshold)
+
+
 def test_router_on_a_photograph_sharp_deblurred_and_failed():
     sharp = _photo("astronaut")
-    router = Router()
+    router = Router(FrontendConfig(threshold_policy="fixed"), detector=_s3())
     d = router.route(sharp)
     assert d.frame_class == "sharp" and d.deblurred is None and d.laplacian_ratio is None
-    assert d.sharpness >= d.threshold == pytest.approx(0.3342000825986075)
+    assert d.sharpness >= d.threshold == pytest.approx(S3_THRESHOLD)
 
     blurry, field = _line_blur(sharp, 15, 30)  # known kernel
     d = router.route(blurry, field=field)
@@ -125,14 +135,15 @@ def test_router_on_a_photograph_sharp_deblurred_and_failed():
 
     # severely blurred and a deblurrer that cannot help: failed (ratio 1 > 0.99, score below the severe level)
     severe, _ = _line_blur(_photo("chelsea"), 15, 30)
-    r0 = Router(FrontendConfig(deblurrer="none"))
+    r0 = Router(FrontendConfig(deblurrer="none", threshold_policy="fixed"), detector=_s3())
     d = r0.route(severe)
     assert d.laplacian_ratio == pytest.approx(1.0) and d.sharpness < d.fail_threshold
     assert d.frame_class == "failed" and not d.tracked
-    assert d.fail_threshold == pytest.approx(0.3342000825986075 * 0.45 / 0.81)
+    assert d.fail_threshold == pytest.approx(scaled_toward_zero(S3_THRESHOLD, 0.45 / 0.81))
     # ...the same frame with its kernel known is deblurred
     severe, field = _line_blur(_photo("chelsea"), 15, 30)
-    assert Router().route(severe, field=field).frame_class == "deblurred"
+    assert Router(FrontendConfig(threshold_policy="fixed"), detector=_s3()).route(
+        severe, field=field).frame_class == "deblurred"
 
 
 class _NoiseAmplifier:
@@ -223,7 +234,8 @@ def test_router_builds_the_field_from_exposure_poses():
     ex = exposure_poses(T_mid, T_prev, 0.6, 1.0)  # 0.6 of the interval to the previous pose
     field = D.motion_blur_field(depth, K, ex.T_c_start_c_mid, ex.T_c_end_c_mid, None)
     blurry = linear_to_srgb8(D.blur_with_field(srgb8_to_linear(sharp), field).numpy())
-    d = Router(FrontendConfig(threshold_policy="fixed")).route(blurry, depth_m=depth, K=K, exposure=ex)
+    d = Router(FrontendConfig(threshold_policy="fixed"), detector=_s3()).route(blurry, depth_m=depth, K=K,
+                                                                                exposure=ex)
     assert d.blurry and d.frame_class == "deblurred" and d.laplacian_ratio < 0.99
     err = lambda a: np.mean((a.astype(float) - sharp) ** 2)  # noqa: E731
     assert err(d.deblurred) < 0.7 * err(blurry)
@@ -294,18 +306,40 @@ def test_relative_threshold_on_a_synthetic_score_stream():
 
 
 def test_relative_policy_in_the_router_catches_blur_the_fixed_threshold_misses():
-    # a blur the committed S3 detector calls sharp (above its fixed threshold) but that is far below the stream
+    # a blur the S3 detector calls sharp (above its fixed threshold) but that is far below the stream
     sharp = _photo("astronaut")
     mild, _ = _line_blur(sharp, 5, 0)
-    fixed = Router(deblurrer=D.NoDeblurrer())
+    fixed = Router(FrontendConfig(threshold_policy="fixed"), detector=_s3(), deblurrer=D.NoDeblurrer())
     assert fixed.route(mild).frame_class == "sharp"
-    rel = Router(FrontendConfig(threshold_policy="relative"), deblurrer=D.NoDeblurrer())
+    rel = Router(FrontendConfig(threshold_policy="relative", relative_ratio=0.8), detector=_s3(),
+                 deblurrer=D.NoDeblurrer())
     for dx in range(6):  # recent sharp frames: the same scene, shifted
         assert rel.route(np.ascontiguousarray(np.roll(sharp, 3 * dx, axis=1))).frame_class == "sharp"
     d = rel.route(mild)
     assert d.blurry and d.frame_class == "deblurred"
     assert d.threshold == pytest.approx(0.8 * np.percentile(
         [fixed.detector.score(np.ascontiguousarray(np.roll(sharp, 3 * dx, axis=1))) for dx in range(6)], 90))
+
+
+def test_the_default_policy_is_the_detector_files_and_options_override_it(tmp_path):
+    """Unset options take the committed detector's threshold_policy (the policy its study chose); a file without
+    one gives the documented defaults; an option set by the user wins over the file."""
+    from blurbench.slam.config import DEFAULT_RELATIVE_PERCENTILE, DEFAULT_RELATIVE_RATIO, DEFAULT_THRESHOLD_POLICY
+
+    committed = json.loads((ROOT / "reports" / "study" / "detector.json").read_text())
+    rec = committed["threshold_policy"]
+    r = Router()
+    assert r.policy.name == rec["name"]
+    if rec["name"] == "relative":
+        assert (r.policy.ratio, r.policy.percentile) == (pytest.approx(rec["ratio"]), rec["percentile"])
+        assert rec["ratio"] != DEFAULT_RELATIVE_RATIO  # the file's figure, not the fallback, is what runs
+    assert Router(FrontendConfig(relative_ratio=0.7)).policy.ratio == 0.7
+    assert isinstance(Router(FrontendConfig(threshold_policy="fixed")).policy, FE.FixedThreshold)
+    bare = {k: committed[k] for k in ("schema", "metric", "lower_better", "threshold")}
+    (tmp_path / "d.json").write_text(json.dumps(bare))
+    r = Router(FrontendConfig(detector=str(tmp_path / "d.json")))
+    assert (r.policy.name, r.policy.ratio, r.policy.percentile) == (DEFAULT_THRESHOLD_POLICY, DEFAULT_RELATIVE_RATIO,
+                                                                    DEFAULT_RELATIVE_PERCENTILE)
 
 
 def test_lazy_field_first_frame_and_checkpoint_state():

@@ -71,7 +71,7 @@ REL_FLOOR = 0.01
 """The smallest relative tolerance of a run figure (1 %): optimisation results move with thread counts and summation
 order even for one seed."""
 RANKING_TOP = 5
-"""The study gate tracks the top-5 metrics' consistency and accuracy, and the winner."""
+"""The study gate tracks the top-5 metrics' consistency and accuracy, the winner and the chosen detector."""
 RANKING_TOL = {"consistency": (0.01, 0.02), "accuracy": (0.5, 0.0)}
 """(absolute, relative) tolerances of the ranking figures: consistency within 1 % (deterministic scoring), accuracy
 within half a pair-percent."""
@@ -105,14 +105,25 @@ def collect(folders: list[str | Path]) -> list[Entry]:
                 rows = list(csv.DictReader(f))
             rel = str(rc.parent.relative_to(root))
             plots = [rc.parent / n for n in ("consistency.png", "roc.png") if (rc.parent / n).is_file()]
-            entries.append(Entry(rel if rel != "." else rc.parent.name, rc.parent, ranking_metrics(rows), plots))
+            det = rc.parent / "detector.json"
+            detector = None
+            if det.is_file():
+                try:
+                    detector = json.loads(det.read_text()).get("metric")
+                except json.JSONDecodeError as e:
+                    raise DataFormatError(det, f"not valid JSON ({e.msg})", line=e.lineno) from None
+            entries.append(Entry(rel if rel != "." else rc.parent.name, rc.parent, ranking_metrics(rows, detector),
+                                 plots))
     return entries
 
 
-def ranking_metrics(rows: list[dict[str, str]]) -> dict[str, Any]:
-    """A ``ranking.csv`` as an entry: the rows, the winner (highest consistency), and per metric
-    ``consistency:<name>`` and ``accuracy:<name>`` (what the study gate tracks)."""
+def ranking_metrics(rows: list[dict[str, str]], detector: str | None = None) -> dict[str, Any]:
+    """A ``ranking.csv`` as an entry: the rows, the winner (highest consistency), the metric of the study's
+    ``detector.json`` when it has one (``detector``: chosen by the study's rule, not always the winner), and per
+    metric ``consistency:<name>`` and ``accuracy:<name>`` (what the study gate tracks)."""
     m: dict[str, Any] = {"kind": "ranking", "ranking": rows}
+    if detector:
+        m["detector"] = detector
     scored = [r for r in rows if r.get("consistency") not in (None, "")]
     if scored:
         m["winner"] = max(scored, key=lambda r: float(r["consistency"]))["metric"]
@@ -358,8 +369,9 @@ def make_baseline(entries: list[Entry], spread: dict[str, dict[str, dict[str, fl
 
 def _ranking_baseline(m: dict[str, Any]) -> dict[str, dict[str, Any]]:
     figs: dict[str, dict[str, Any]] = {}
-    if m.get("winner"):
-        figs["winner"] = {"value": m["winner"], "better": "equal"}
+    for key in ("winner", "detector"):
+        if m.get(key):
+            figs[key] = {"value": m[key], "better": "equal"}
     for name in m.get("_order", [])[:RANKING_TOP]:
         for fig, better in (("consistency", "higher"), ("accuracy", "higher")):
             a, r = RANKING_TOL[fig]

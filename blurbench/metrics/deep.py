@@ -178,6 +178,13 @@ ONNX_FILES: dict[str, Path] = {}
 """Registered ONNX metric -> its model file (``weights list``)."""
 
 
+def training_sources(meta: dict[str, Any]) -> tuple[str, ...]:
+    """The data sources of a sidecar's training manifest (``training.data.sets[*].source``, every split: a
+    validation set steered the training too); empty when the sidecar records none."""
+    sets = ((meta.get("training") or {}).get("data") or {}).get("sets") or []
+    return tuple(sorted({str(x["source"]) for x in sets if isinstance(x, dict) and x.get("source")}))
+
+
 def register_onnx_file(model: Path, key: str, meta: dict[str, Any], *, aliases: tuple[str, ...] = (),
                        reference: str = "user model") -> str:
     """Register ``model`` (an ONNX file, sidecar keys in the module docstring, already read into ``meta``) as
@@ -209,7 +216,7 @@ def register_onnx_file(model: Path, key: str, meta: dict[str, Any], *, aliases: 
     register_metric(key, lower_better=meta["lower_better"], score_range=(rng[0], rng[1]), input="rgb",
                     colour=meta.get("colour", "srgb"), family="deep", citation=meta.get("citation", str(model)),
                     backend="onnx", aliases=aliases, reference=reference, min_size=int(meta.get("min_size", 8)),
-                    available=available)(fn)
+                    available=available, trained_on=training_sources(meta))(fn)
     ONNX_FILES[key] = model
     return key
 

@@ -29,6 +29,14 @@ required, the rest optional — written when known):
 ``transfer``           threshold transfer, leave one source out: ``{"method": text, "held_out": {name:
                        {"threshold": number (the metric's units, calibrated on all other sources), "sharp",
                        "blurry": counts, "tpr", "tnr", "balanced_accuracy": fractions or null}}}``
+``threshold_policy``   the policy the study found to hold on unseen sources: ``{"name": "fixed" | "relative",
+                       "method": text, "min_blur_px": pixels, "held_out": {name: {"policy", "sharp", "blurry",
+                       "tpr", "tnr", "balanced_accuracy", "threshold" (fixed, the metric's units) | "ratio"
+                       (relative)}}}``; relative adds ``"ratio"`` in (0, 1], ``"percentile"`` in [0, 100] and
+                       ``"balanced_accuracy"`` (calibrated on every source). The SLAM front end uses it unless
+                       ``frontend.threshold_policy`` / ``relative_ratio`` / ``relative_percentile`` are set
+``selection``          how the metric was chosen: ``{"rule": text, "policy_reason": text, "candidates": [{"metric",
+                       "fixed_loso_worst", "relative_loso_worst", "consistency"}], "excluded": {metric: reason}}``
 =====================  ==========================================================================================
 
 Reading (:meth:`DetectorFile.load`, :meth:`DetectorFile.from_json`) validates every field and raises
@@ -57,11 +65,17 @@ CALIBRATION_METHOD = ("maximum balanced accuracy over the pooled sharp (positive
 """How :func:`blurbench.metrics.study.calibrate_threshold` chooses the threshold (the ``calibration.method`` text)."""
 
 _KEYS = ("schema", "metric", "lower_better", "threshold", "blurry_when", "rule", "calibration", "consistency",
-         "accuracy", "effect_size", "created", "blurbench", "data", "sources", "transfer")
+         "accuracy", "effect_size", "created", "blurbench", "data", "sources", "transfer", "threshold_policy",
+         "selection")
 _RATE_KEYS = ("sharp", "blurry", "tpr", "tnr", "balanced_accuracy")
 TRANSFER_METHOD = ("leave one source out: the maximum-balanced-accuracy threshold of all other sources' images, "
                    "tested on the held-out source")
 """The ``transfer.method`` text :mod:`blurbench.metrics.rank` writes."""
+POLICY_METHOD = ("leave one source out on the sources with both classes: fixed, the maximum-balanced-accuracy "
+                 "threshold of the other sources' images; relative, the maximum-balanced-accuracy ratio of the other "
+                 "sources, each image's sharpness taken relative to the percentile of its own source's images")
+"""The ``threshold_policy.method`` text :mod:`blurbench.metrics.rank` writes."""
+POLICY_NAMES = ("fixed", "relative")
 _CALIBRATION_KEYS = ("method", "balanced_accuracy", "tpr", "tnr", "auc", "pairs")
 
 
@@ -103,6 +117,10 @@ class DetectorFile:
     """Per source: counts and the rates of this threshold (module docstring)."""
     transfer: dict[str, Any] | None = None
     """Leave-one-source-out threshold transfer (module docstring)."""
+    threshold_policy: dict[str, Any] | None = None
+    """The threshold policy that held on unseen sources (module docstring)."""
+    selection: dict[str, Any] | None = None
+    """How the study chose this metric (module docstring)."""
     schema: str = field(default=SCHEMA)
 
     def __post_init__(self) -> None:
@@ -135,6 +153,10 @@ class DetectorFile:
             d["transfer"] = {"method": self.transfer["method"], "held_out": {
                 k: {"threshold": v["threshold"], **{r: _finite_or_none(v[r]) for r in _RATE_KEYS}}
                 for k, v in self.transfer["held_out"].items()}}
+        if self.threshold_policy is not None:
+            d["threshold_policy"] = _clean_json(self.threshold_policy)
+        if self.selection is not None:
+            d["selection"] = _clean_json(self.selection)
         return d
 
     def to_json(self) -> str:
@@ -209,6 +231,10 @@ class DetectorFile:
             if not isinstance(tr, dict) or sorted(tr) != ["held_out", "method"] or not isinstance(tr["method"], str):
                 raise bad("transfer", f"must be an object {{\"method\": text, \"held_out\": {{...}}}}, got {tr!r}")
             _check_rate_map(tr["held_out"], "transfer.held_out", bad, threshold=True)
+        if "threshold_policy" in d:
+            _check_policy(d["threshold_policy"], bad)
+        if "selection" in d:
+            _check_selection(d["selection"], bad)
         if "blurry_when" in d and d["blurry_when"] not in BLURRY_WHEN:
             raise bad("blurry_when", f"blurry_when is {d['blurry_when']!r}, not 'below' or 'above'")
         if registry:  # before the consistency of blurry_when with lower_better: the registry knows the polarity
@@ -217,7 +243,7 @@ class DetectorFile:
             out = cls(d["metric"], d["lower_better"], float(d["threshold"]), d.get("blurry_when"), cal,
                       *(float(d[k]) if k in d else None for k in ("consistency", "accuracy", "effect_size")),
                       d.get("created"), d.get("blurbench"), tuple(d["data"]) if "data" in d else None,
-                      d.get("sources"), d.get("transfer"))
+                      d.get("sources"), d.get("transfer"), d.get("threshold_policy"), d.get("selection"))
         except _FieldError as e:
             raise bad(e.key, e.msg) from None
         if "rule" in d and d["rule"] != out.rule:
@@ -293,6 +319,71 @@ def _check_rate_map(m: Any, key: str, bad, threshold: bool = False) -> None:
                 raise bad(f"{key}.{name}.{r}", f"must be a fraction in [0, 1] or null, got {v[r]!r}")
         if threshold and (not _is_number(v["threshold"]) or not math.isfinite(v["threshold"])):
             raise bad(f"{key}.{name}.threshold", f"must be a finite number, got {v['threshold']!r}")
+
+
+def _clean_json(v: Any) -> Any:
+    """``v`` with non-finite floats as null (JSON has no NaN)."""
+    if isinstance(v, dict):
+        return {k: _clean_json(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean_json(x) for x in v]
+    return _finite_or_none(v)
+
+
+def _check_policy(p: Any, bad) -> None:
+    """``threshold_policy`` (module docstring)."""
+    if not isinstance(p, dict) or p.get("name") not in POLICY_NAMES:
+        raise bad("threshold_policy", f"must be an object whose name is {' or '.join(POLICY_NAMES)}, got {p!r}")
+    allowed = {"name", "method", "min_blur_px", "held_out"} | (
+        {"ratio", "percentile", "balanced_accuracy"} if p["name"] == "relative" else set())
+    odd = sorted(set(p) - allowed)
+    if odd:
+        raise bad("threshold_policy", f"unknown key(s) {', '.join(map(repr, odd))} for the {p['name']} policy")
+    if not isinstance(p.get("method", ""), str):
+        raise bad("threshold_policy.method", f"must be text, got {p['method']!r}")
+    if "min_blur_px" in p and (not _is_number(p["min_blur_px"]) or p["min_blur_px"] < 0):
+        raise bad("threshold_policy.min_blur_px", f"must be a number of pixels >= 0, got {p['min_blur_px']!r}")
+    if p["name"] == "relative":
+        for k, lo, hi, lo_open in (("ratio", 0.0, 1.0, True), ("percentile", 0.0, 100.0, False)):
+            v = p.get(k)
+            if not _is_number(v) or not ((lo < v) if lo_open else (lo <= v)) or v > hi:
+                raise bad(f"threshold_policy.{k}", f"must be a number in {'(' if lo_open else '['}{lo:g}, {hi:g}], "
+                                                   f"got {v!r}")
+        ba = p.get("balanced_accuracy")
+        if ba is not None and (not _is_number(ba) or not 0.0 <= ba <= 1.0):
+            raise bad("threshold_policy.balanced_accuracy", f"must be a fraction in [0, 1], got {ba!r}")
+    ho = p.get("held_out", {})
+    if not isinstance(ho, dict):
+        raise bad("threshold_policy.held_out", f"must be an object keyed by source name, got {ho!r}")
+    for name, v in ho.items():
+        where = f"threshold_policy.held_out.{name}"
+        if not isinstance(v, dict) or v.get("policy") not in POLICY_NAMES:
+            raise bad(where, f"must be an object with a policy ({' or '.join(POLICY_NAMES)}), got {v!r}")
+        level = "threshold" if v["policy"] == "fixed" else "ratio"
+        keys = sorted(_RATE_KEYS + ("policy", level))
+        if sorted(v) != keys:
+            raise bad(where, f"must have exactly {', '.join(keys)}, got {sorted(v)}")
+        _check_rate_map({name: {k: v[k] for k in _RATE_KEYS}}, "threshold_policy.held_out", bad)
+        if not _is_number(v[level]) or not math.isfinite(v[level]):
+            raise bad(f"{where}.{level}", f"must be a finite number, got {v[level]!r}")
+
+
+def _check_selection(sel: Any, bad) -> None:
+    """``selection`` (module docstring)."""
+    keys = ["candidates", "excluded", "policy_reason", "rule"]
+    if not isinstance(sel, dict) or sorted(sel) != keys:
+        raise bad("selection", f"must be an object with exactly {', '.join(keys)}, got {sel!r}")
+    if not isinstance(sel["rule"], str) or not isinstance(sel["policy_reason"], str):
+        raise bad("selection", "rule and policy_reason must be text")
+    if not isinstance(sel["excluded"], dict) or not all(isinstance(v, str) for v in sel["excluded"].values()):
+        raise bad("selection.excluded", f"must map metric names to reasons, got {sel['excluded']!r}")
+    cand = sel["candidates"]
+    ckeys = ["consistency", "fixed_loso_worst", "metric", "relative_loso_worst"]
+    if not isinstance(cand, list) or not all(isinstance(c, dict) and sorted(c) == ckeys for c in cand):
+        raise bad("selection.candidates", f"must be a list of objects with exactly {', '.join(ckeys)}")
+    for c in cand:
+        if not isinstance(c["metric"], str) or not all(c[k] is None or _is_number(c[k]) for k in ckeys if k != "metric"):
+            raise bad("selection.candidates", f"a candidate needs a metric name and numbers (or null), got {c!r}")
 
 
 def _is_number(v: Any) -> bool:

@@ -14,9 +14,11 @@ for published sharp-frame lists) join the detector-user statistics (:func:`detec
 
 Outputs (``--out DIR``): ``scores.csv`` (pair, metric, sharp_score, blur_score), ``ranking.csv``,
 ``ranking_by_group.csv`` (by blur type, by blur-amount tercile, by source), ``ranking.md``,
-``consistency.png``, ``distributions.png``, ``roc.png`` + ``roc.csv`` (the winner's ROC) and ``detector.json``
-(the format: :mod:`blurbench.metrics.detector`); the detector-user study (:func:`write_detector_study`):
-``detection.csv`` / ``.md``, ``by_source.csv``, ``by_amount.csv``, ``transfer.csv``, ``robustness.csv``,
+``consistency.png``, ``distributions.png``, ``roc.png`` + ``roc.csv`` (the detector's ROC) and ``detector.json``
+(the format: :mod:`blurbench.metrics.detector`; the metric and threshold policy chosen by :func:`select_detector`,
+whose rule is :data:`SELECTION_RULE` — not simply the highest consistency, which is the paper's choice but whose
+fixed threshold does not transfer to unseen sources); the detector-user study (:func:`write_detector_study`):
+``detection.csv`` / ``.md``, ``by_source.csv``, ``by_amount.csv``, ``transfer.csv``, ``policy_transfer.csv``, ``robustness.csv``,
 ``timing.csv``, ``roc_by_source.png``, ``accuracy_vs_amount.png``, ``transfer.png``. ``ranking_by_group.csv`` also
 groups by graded amount (pairs.csv ``amount_px``), by type × amount and by sensor condition.
 """
@@ -38,7 +40,7 @@ import numpy as np
 from .. import __version__
 from ..errors import ConfigError, DataFormatError, DataMissingError
 from ..io import IMAGE_EXTENSIONS, atomic_path, write_text_atomic
-from .detector import CALIBRATION_METHOD, TRANSFER_METHOD, Calibration, DetectorFile
+from .detector import CALIBRATION_METHOD, POLICY_METHOD, TRANSFER_METHOD, Calibration, DetectorFile
 from .registry import resolve
 from .scoring import default_cache_path, offline_panel, score_files
 from .study import calibrate_threshold, pair_statistics, rank
@@ -299,18 +301,22 @@ def rank_metrics(pairs: list[Pair], out_dir: str | Path, metrics: list[str] | No
     study = detector_study(images, values, names, _graded_pair_accuracy(pairs, names, normalised))
     order = [r["metric"] for r in ranking]
 
-    best = next((r for r in ranking if r.get("n")), None)
+    data_sources = sorted({p.source for p in pairs})
+    choice = select_detector(study["summary"], ranking, data_sources)
+    best = next((r for r in ranking if r["metric"] == choice["metric"]), None) if choice else None
     detector = None
     if best is not None:
         m = best["metric"]
         s, b, ok = native[m]
+        pt = study["policy_transfer"].get(m)
         th = calibrate_threshold(s[ok], b[ok], resolve(m).lower_better)
         detector = DetectorFile(
             metric=m, lower_better=resolve(m).lower_better, threshold=th.threshold, blurry_when=th.blurry_when,
             calibration=Calibration(CALIBRATION_METHOD, th.balanced_accuracy, th.tpr, th.tnr, th.auc, int(ok.sum())),
             consistency=float(best["consistency"]), accuracy=float(best["accuracy"]),
             effect_size=float(best["effect_size"]), created=time.strftime("%Y-%m-%dT%H:%M:%S"), blurbench=__version__,
-            data=tuple(sorted({p.source for p in pairs})),
+            data=tuple(data_sources), threshold_policy=_policy_record(choice["policy"], pt),
+            selection={k: choice[k] for k in ("rule", "policy_reason", "candidates", "excluded")},
             sources=_source_rates(images, values[m], resolve(m).lower_better, th.threshold),
             transfer={"method": TRANSFER_METHOD, "held_out": {
                 t["calibrated_on"][len("all but "):]: {k: t[k] for k in ("threshold", "sharp", "blurry", "tpr", "tnr",
@@ -327,6 +333,92 @@ def rank_metrics(pairs: list[Pair], out_dir: str | Path, metrics: list[str] | No
     write_detector_study(out, study, timed, order)
     return {"pairs": len(pairs), "metrics": len(names), "ranking": ranking,
             "detector": detector.to_dict() if detector else None, "detection": study["summary"]}
+
+
+POLICY_MIN_BLUR_PX = 2.0
+"""The policy comparison (:func:`blurbench.metrics.study.policy_transfer`, ``policy_transfer.csv``) and the
+detector selection judge blur of at least this graded amount (pixels; ungraded real blur always counts): below it a
+frame is barely blurry, and no detector is asked to find it (issue 13's target: blur ≥ 2 px)."""
+SELECTION_TARGET = 0.85
+"""The worst held-out balanced accuracy at which a fixed threshold counts as transferring (issue 13's target)."""
+SELECTION_TIE = 0.01
+"""Worst held-out balanced accuracies within this of the best are a tie, broken by consistency."""
+SELECTION_RULE = (
+    "eligible: metrics defined on every labelled image and not trained on any of the study's sources (their "
+    "figures here would not be held-out); policy: fixed when an eligible metric's fixed threshold keeps a worst "
+    f"held-out balanced accuracy >= {SELECTION_TARGET} (leave one source out, blur >= {POLICY_MIN_BLUR_PX:g} px), "
+    "relative otherwise; metric: the eligible metric with the highest worst held-out balanced accuracy under that "
+    f"policy, metrics within {SELECTION_TIE} of it ranked by consistency")
+"""The documented rule :func:`select_detector` applies (recorded in ``detector.json`` ``selection.rule``)."""
+SELECTION_CANDIDATES = 10
+"""Candidates recorded in ``detector.json`` ``selection.candidates`` (the best by the rule's key)."""
+
+
+def select_detector(summary: list[dict[str, Any]], ranking: list[dict[str, Any]], data_sources: list[str]
+                    ) -> dict[str, Any] | None:
+    """The detector a study recommends, by :data:`SELECTION_RULE`, from :func:`detector_study`'s ``summary`` rows
+    (``fixed_loso_worst``, ``relative_loso_worst``, ``images_undefined``) and the consistency ``ranking``.
+
+    Returns ``{"metric", "policy": "fixed" | "relative", "policy_reason", "rule", "candidates": [{metric,
+    fixed_loso_worst, relative_loso_worst, consistency}], "excluded": {metric: reason}}``; None when no metric is
+    eligible. A study without the policy comparison (fewer than two sources with both classes) falls back to the
+    paper's choice, the highest consistency, with the fixed policy."""
+    cons = {r["metric"]: float(r["consistency"]) for r in ranking if r.get("n")}
+    excluded: dict[str, str] = {}
+    rows = []
+    for r in summary:
+        m = r["metric"]
+        if m not in cons:
+            excluded[m] = "not ranked (undefined on every pair)"
+            continue
+        trained = sorted(set(resolve(m).trained_on) & set(data_sources))
+        if trained:
+            excluded[m] = f"trained on the study's source(s) {', '.join(trained)}"
+        elif r.get("images_undefined"):
+            excluded[m] = f"undefined on {r['images_undefined']} labelled image(s)"
+        else:
+            rows.append(r)
+    with_policy = [r for r in rows if "relative_loso_worst" in r and "fixed_loso_worst" in r]
+    if not with_policy:
+        if not rows:
+            return None
+        m = max(rows, key=lambda r: cons[r["metric"]])["metric"]
+        return {"metric": m, "policy": "fixed", "rule": SELECTION_RULE, "excluded": excluded, "candidates": [],
+                "policy_reason": "no policy comparison (fewer than two held-out sources with both classes): the "
+                                 "paper's choice, the highest consistency, at its fixed threshold"}
+    best_fixed = max(float(r["fixed_loso_worst"]) for r in with_policy)
+    policy = "fixed" if best_fixed >= SELECTION_TARGET else "relative"
+    key = f"{policy}_loso_worst"
+    top = max(float(r[key]) for r in with_policy)
+    tied = [r for r in with_policy if float(r[key]) >= top - SELECTION_TIE]
+    m = max(tied, key=lambda r: (cons[r["metric"]], -with_policy.index(r)))["metric"]
+    best_rel = max(float(r["relative_loso_worst"]) for r in with_policy)
+    reason = (f"the best fixed threshold's worst held-out balanced accuracy is {best_fixed:.3f} "
+              f"({'>=' if policy == 'fixed' else '<'} {SELECTION_TARGET}); the best relative policy's is "
+              f"{best_rel:.3f}")
+    ordered = sorted(with_policy, key=lambda r: (-float(r[key]), -cons[r["metric"]]))[:SELECTION_CANDIDATES]
+    candidates = [{"metric": r["metric"], "fixed_loso_worst": float(r["fixed_loso_worst"]),
+                   "relative_loso_worst": float(r["relative_loso_worst"]), "consistency": cons[r["metric"]]}
+                  for r in ordered]
+    return {"metric": m, "policy": policy, "policy_reason": reason, "rule": SELECTION_RULE, "candidates": candidates,
+            "excluded": excluded}
+
+
+def _policy_record(policy: str, pt: dict[str, Any] | None) -> dict[str, Any] | None:
+    """``detector.json`` ``threshold_policy`` for the chosen metric's policy transfer ``pt``."""
+    if pt is None:
+        return {"name": "fixed", "method": "no policy comparison in this study", "min_blur_px": POLICY_MIN_BLUR_PX,
+                "held_out": {}}
+    rec: dict[str, Any] = {"name": policy, "method": POLICY_METHOD, "min_blur_px": POLICY_MIN_BLUR_PX}
+    if policy == "relative":
+        pooled = pt["pooled"]["relative"]
+        rec.update(ratio=pooled["ratio"], percentile=pt["percentile"], balanced_accuracy=pooled["balanced_accuracy"])
+    rec["held_out"] = {src: {"policy": pol, **{k: v[pol][k] for k in ("sharp", "blurry", "tpr", "tnr",
+                                                                       "balanced_accuracy")},
+                             ("threshold" if pol == "fixed" else "ratio"):
+                                 v[pol]["threshold" if pol == "fixed" else "ratio"]}
+                       for src, v in pt["held_out"].items() for pol in (policy,)}
+    return rec
 
 
 def _graded_pair_accuracy(pairs: list[Pair], names: list[str], normalised) -> dict[str, dict[tuple[str, float], float]]:
@@ -395,6 +487,22 @@ def ranking_markdown(ranking: list[dict[str, Any]], n_pairs: int, detector: Dete
     if detector is not None:
         lines += ["", f"Detector: **{detector.metric}** — {detector.rule} (balanced accuracy "
                       f"{detector.calibration.balanced_accuracy:.3f}, AUC {detector.calibration.auc:.3f})."]
+        pol, sel = detector.threshold_policy, detector.selection
+        if pol is not None and pol["name"] == "relative":
+            lines += ["", f"Threshold policy: **relative** — a frame is blurry when its sharpness falls below "
+                          f"{pol['ratio']:.3f} × the {pol['percentile']:g}th percentile of its context (the SLAM "
+                          "front end's running window)."]
+        elif pol is not None:
+            lines += ["", "Threshold policy: **fixed** (the threshold above, as in the paper)."]
+        if sel is not None:
+            lines += ["", f"Chosen by the rule: {sel['rule']}. Why this policy: {sel['policy_reason']}."]
+            if sel["candidates"]:
+                lines += ["", "| candidate | worst held-out BA, fixed | worst held-out BA, relative | consistency |",
+                          "|---|---:|---:|---:|"]
+                lines += [f"| {c['metric']} | {f(c['fixed_loso_worst'], 3)} | {f(c['relative_loso_worst'], 3)} | "
+                          f"{f(c['consistency'])} |" for c in sel["candidates"]]
+            if sel["excluded"]:
+                lines += ["", "Not eligible: " + "; ".join(f"{k} ({v})" for k, v in sel["excluded"].items()) + "."]
     return "\n".join(lines) + "\n"
 
 
@@ -618,16 +726,20 @@ def detector_study(images: list[LabelledImage], values: dict[str, dict[str, floa
     ``values[metric][str(path)]`` = native score (missing / NaN: undefined, left out).
 
     Returns ``{"summary": [row per metric], "by_source": rows, "by_amount": rows, "transfer": rows,
-    "robustness": rows, "roc": {metric: {source: (fpr, tpr)}}}``; thresholds in the metric's own units. Pooled:
+    "robustness": rows, "roc": {metric: {source: (fpr, tpr)}}, "policy_transfer": {metric:
+    :func:`~blurbench.metrics.study.policy_transfer`}}``; thresholds in the metric's own units. Policy transfer:
+    the fixed and the relative threshold policy left-one-source-out on the sources with both classes and ≥
+    ``LOSO_MIN_IMAGES`` images, blur ≥ :data:`POLICY_MIN_BLUR_PX` (summary ``fixed_loso_worst``,
+    ``relative_loso_worst`` and their sources; ``relative_ratio`` calibrated on all of them). Pooled:
     every labelled image. Detection limit: the sharp images of graded pairs against their blurred images per
     graded amount (all types; and per type). Robustness: the threshold calibrated on the ``clean`` graded
     pairs, tested on the sharp images of every other condition."""
-    from .study import (detection_limit, false_blurry_rates, max_balanced_accuracy, operating_points, rates_at,
-                        roc_auc, threshold_transfer)
+    from .study import (detection_limit, false_blurry_rates, max_balanced_accuracy, operating_points,
+                        policy_transfer, rates_at, roc_auc, threshold_transfer)
 
     pair_accuracy = pair_accuracy or {}
     out: dict[str, Any] = {"summary": [], "by_source": [], "by_amount": [], "transfer": [], "robustness": [],
-                           "roc": {}}
+                           "roc": {}, "policy_transfer": {}}
     labels = np.array([x.label for x in images])
     sources = np.array([x.source for x in images])
     types = np.array([x.blur_type for x in images])
@@ -675,6 +787,20 @@ def detector_study(images: list[LabelledImage], values: dict[str, dict[str, floa
                      (t["tpr"] if t["blurry"] == 0 else t["tnr"]) for t in loso]
             row["loso_worst"] = float(np.nanmin(worst))
             row["loso_worst_source"] = loso[int(np.nanargmin(worst))]["tested_on"]
+        # the two threshold policies on the same held-out images (blur >= POLICY_MIN_BLUR_PX or ungraded)
+        judged = ok & ((labels == "sharp") | ((labels == "blurry") & ~(grades < POLICY_MIN_BLUR_PX)))
+        pt_src = {src: (h[S & judged & (sources == src)], h[B & judged & (sources == src)])
+                  for src in sorted(set(sources.tolist()))}
+        pt_src = {k: v for k, v in pt_src.items() if len(v[0]) and len(v[1]) and len(v[0]) + len(v[1]) >= LOSO_MIN_IMAGES}
+        if len(pt_src) >= 2:
+            pt = policy_transfer(pt_src, {k: h[ok & (sources == k)] for k in pt_src})
+            out["policy_transfer"][m] = pt
+            for pol in ("fixed", "relative"):
+                ba = {k: v[pol]["balanced_accuracy"] for k, v in pt["held_out"].items()}
+                worst = min(ba, key=ba.get)
+                row[f"{pol}_loso_worst"] = ba[worst]
+                row[f"{pol}_loso_worst_source"] = worst
+            row["relative_ratio"] = pt["pooled"]["relative"]["ratio"]
         # detection limit per graded amount (all types, then each type)
         gs = S & is_graded
         if gs.any():
@@ -707,7 +833,9 @@ def detector_study(images: list[LabelledImage], values: dict[str, dict[str, floa
 
 
 SUMMARY_COLUMNS = ["metric", "images_sharp", "images_blurry", "images_undefined", "auc", "max_balanced_accuracy",
-                   "threshold", "tpr", "tnr", "loso_worst", "loso_worst_source", "detection_limit_px",
+                   "threshold", "tpr", "tnr", "loso_worst", "loso_worst_source", "fixed_loso_worst",
+                   "fixed_loso_worst_source", "relative_loso_worst", "relative_loso_worst_source", "relative_ratio",
+                   "detection_limit_px",
                    "detection_limit_motion_px", "detection_limit_defocus_px", "detection_limit_mixed_px",
                    "detection_threshold", "false_blurry_clean", "false_blurry_noise", "false_blurry_jpeg",
                    "false_blurry_noise+jpeg", "ms_320x240", "ms_640x480"]
@@ -715,7 +843,7 @@ SUMMARY_COLUMNS = ["metric", "images_sharp", "images_blurry", "images_undefined"
 
 def write_detector_study(out: Path, study: dict[str, Any], timing: list[dict[str, Any]], order: list[str]) -> None:
     """``detection.csv`` / ``.md`` (one row per metric, in ``order``), ``by_source.csv``, ``by_amount.csv``,
-    ``transfer.csv``, ``robustness.csv``, ``timing.csv`` and the plots ``roc_by_source.png``,
+    ``transfer.csv``, ``policy_transfer.csv``, ``robustness.csv``, ``timing.csv`` and the plots ``roc_by_source.png``,
     ``accuracy_vs_amount.png``, ``transfer.png``."""
     rows = {r["metric"]: dict(r) for r in study["summary"]}
     for t in timing:
@@ -733,6 +861,13 @@ def write_detector_study(out: Path, study: dict[str, Any], timing: list[dict[str
     _write_csv(out / "robustness.csv", study["robustness"], ["metric", "condition", "threshold", "sharp",
                                                               "false_blurry"])
     _write_csv(out / "timing.csv", timing, ["metric", "width", "height", "ms", "calls"])
+    pt_rows = [{"metric": m, "tested_on": src, "policy": pol, "threshold": v[pol].get("threshold", ""),
+                "ratio": v[pol].get("ratio", ""), **{k: v[pol][k] for k in ("tpr", "tnr", "balanced_accuracy",
+                                                                            "sharp", "blurry")}}
+               for m in order if m in study["policy_transfer"]
+               for src, v in study["policy_transfer"][m]["held_out"].items() for pol in ("fixed", "relative")]
+    _write_csv(out / "policy_transfer.csv", pt_rows, ["metric", "tested_on", "policy", "threshold", "ratio", "tpr",
+                                                       "tnr", "balanced_accuracy", "sharp", "blurry"])
     write_text_atomic(out / "detection.md", detection_markdown(summary, study, order))
     _study_plots(out, study, order)
 

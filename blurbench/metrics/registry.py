@@ -45,7 +45,7 @@ class MetricSpec:
     ``nr-iqa``, ``sharpness``, ``focus`` or ``deep``; backend: ``numpy``, ``torch``, ``pyiqa``, ``onnx``;
     citation: the paper; reference: the established implementation the tests compare with (or the property
     checked when there is none); min_size: smallest image side accepted (px); fn: ``prepared image -> float``;
-    available: ``() -> (ok, reason)``.
+    available: ``() -> (ok, reason)``; trained_on: the sources a learned metric was trained on.
     """
 
     name: str
@@ -61,6 +61,9 @@ class MetricSpec:
     reference: str = ""
     min_size: int = 16
     available: Callable[[], tuple[bool, str]] = field(default=_always, compare=False)
+    trained_on: tuple[str, ...] = ()
+    """Data sources a learned metric's weights were trained on (its training manifest's ``source`` names; empty
+    for a hand-made metric): a study on those sources does not judge it on unseen data."""
 
     def row(self) -> dict[str, Any]:
         ok, why = self.available()
@@ -77,7 +80,7 @@ _ALIASES: dict[str, str] = {}
 def register_metric(name: str, *, lower_better: bool, score_range: tuple[float | None, float | None], input: str,
                     colour: str = "srgb", family: str, citation: str, backend: str = "numpy",
                     aliases: tuple[str, ...] = (), reference: str = "", min_size: int = 16,
-                    available: Callable[[], tuple[bool, str]] | None = None):
+                    available: Callable[[], tuple[bool, str]] | None = None, trained_on: tuple[str, ...] = ()):
     """Decorator: register ``fn(prepared_image, **options) -> float`` under ``name``."""
     if input not in ("grey", "rgb") or colour not in ("srgb", "linear"):
         raise ValueError(f"{name}: input must be grey|rgb and colour srgb|linear")
@@ -87,7 +90,8 @@ def register_metric(name: str, *, lower_better: bool, score_range: tuple[float |
         if key in REGISTRY or key in _ALIASES:
             raise ValueError(f"metric {key!r} registered twice")
         REGISTRY[key] = MetricSpec(key, fn, lower_better, score_range, input, colour, family, citation, backend,
-                                   tuple(a.lower() for a in aliases), reference, min_size, available or _always)
+                                   tuple(a.lower() for a in aliases), reference, min_size, available or _always,
+                                   tuple(trained_on))
         for a in aliases:
             _ALIASES[a.lower()] = key
         return fn

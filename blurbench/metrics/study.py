@@ -267,3 +267,59 @@ def false_blurry_rates(clean_sharp: np.ndarray, clean_blur: np.ndarray,
         if len(v):
             rates[k] = float(np.mean(np.asarray(v, dtype=np.float64) <= th))
     return {"threshold": th, "false_blurry": rates}
+
+
+RELATIVE_PERCENTILE = 90.0
+"""The percentile of a context's sharpness taken as its sharp level (the SLAM's relative policy default)."""
+
+
+def relative_sharpness(values: np.ndarray, context: np.ndarray, percentile: float = RELATIVE_PERCENTILE
+                       ) -> np.ndarray:
+    """Sharpness relative to its context, ``u = (h − ref) / |ref|`` with ``ref`` the ``percentile``-th percentile
+    of ``context`` (polarity-normalised values, higher = sharper). The relative threshold policy of the SLAM front
+    end (:class:`blurbench.slam.frontend.RelativeThreshold`) calls a frame blurry when ``h < ref − (1 − r)·|ref|``,
+    that is ``u < r − 1``: a cut ``c`` on ``u`` is the ratio ``r = 1 + c``."""
+    ref = float(np.percentile(np.asarray(context, dtype=np.float64), percentile))
+    scale = abs(ref) if ref != 0 else 1.0
+    return (np.asarray(values, dtype=np.float64) - ref) / scale
+
+
+def ratio_of_cut(cut: float) -> float:
+    """The relative policy's ratio of a cut on :func:`relative_sharpness` (``1 + cut``, clipped to (0, 1]: a
+    ratio above 1 would call frames sharper than the sharp level blurry)."""
+    return float(min(1.0, max(1e-6, 1.0 + cut)))
+
+
+def policy_transfer(by_source: dict[str, tuple[np.ndarray, np.ndarray]],
+                    context: dict[str, np.ndarray], percentile: float = RELATIVE_PERCENTILE) -> dict[str, Any]:
+    """Leave-one-source-out transfer of the two threshold policies on the same held-out images.
+
+    ``by_source[name] = (sharp, blurry)``: the images a policy is judged on (polarity-normalised, both classes
+    present); ``context[name]``: every image of that source (the frames a sequence's running statistic sees, sharp
+    and blurry alike). For each held-out source: **fixed** — the max-balanced-accuracy threshold of all the other
+    sources' images, tested on it; **relative** — the max-balanced-accuracy cut on :func:`relative_sharpness`
+    (each source against its own context) of the other sources, as a ratio (:func:`ratio_of_cut`), tested on it.
+    Returns ``{"held_out": {name: {"fixed": rates + "threshold", "relative": rates + "ratio"}}, "pooled":
+    {"relative": rates + "ratio" calibrated on every source}}``; rates as :func:`rates_at`."""
+    names = sorted(by_source)
+    rel = {n: tuple(relative_sharpness(x, context[n], percentile) for x in by_source[n]) for n in names}
+    out: dict[str, Any] = {"held_out": {}, "percentile": float(percentile)}
+    for t in names:
+        rest = [n for n in names if n != t]
+        if not rest:
+            continue
+        s = np.concatenate([by_source[n][0] for n in rest])
+        b = np.concatenate([by_source[n][1] for n in rest])
+        th = max_balanced_accuracy(s, b)["threshold"]
+        rs = np.concatenate([rel[n][0] for n in rest])
+        rb = np.concatenate([rel[n][1] for n in rest])
+        ratio = ratio_of_cut(max_balanced_accuracy(rs, rb)["threshold"])
+        out["held_out"][t] = {"fixed": {"threshold": th, **rates_at(*by_source[t], th)},
+                              "relative": {"ratio": ratio, **rates_at(*rel[t], ratio - 1.0)}}
+    if names:
+        rs = np.concatenate([rel[n][0] for n in names])
+        rb = np.concatenate([rel[n][1] for n in names])
+        ratio = ratio_of_cut(max_balanced_accuracy(rs, rb)["threshold"])
+        out["pooled"] = {"relative": {"ratio": ratio, **rates_at(rs, rb, ratio - 1.0)}}
+    return out
+

@@ -409,9 +409,29 @@ def targets(suite: str, agg: dict[str, dict[str, Any]], results) -> dict[str, An
 
 
 def _run_key(row: Row, seq_path: Path, base: dict[str, Any], seed: int) -> str:
-    payload = json.dumps({"row": asdict(row), "input": str(seq_path), "base": base, "seed": seed}, sort_keys=True,
-                         default=str)
+    """What a finished run must match to be reused: the row, input, options, seed and, for a row that routes by
+    the committed detector (our system, blur_handling detector, no detector file of its own), that file's
+    SHA-256 — so a new default detector reruns those rows and only those."""
+    d: dict[str, Any] = {"row": asdict(row), "input": str(seq_path), "base": base, "seed": seed}
+    opts = {**base, **row.options}
+    uses_default = (row.kind == "ours" and str(opts.get("frontend.blur_handling", opts.get("blur_handling", "detector")))
+                    == "detector" and not (opts.get("frontend.detector") or opts.get("detector")))
+    if uses_default:
+        d["default_detector_sha256"] = _default_detector_sha256()
+    payload = json.dumps(d, sort_keys=True, default=str)
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+def _default_detector_sha256() -> str:
+    """SHA-256 of the detector file ``blurbench slam`` loads by default (:meth:`Detector.default`'s file)."""
+    from importlib import resources
+
+    from .frontend import _PACKAGE_DETECTOR, _REPO_DETECTOR
+
+    if _REPO_DETECTOR.is_file():
+        return hashlib.sha256(_REPO_DETECTOR.read_bytes()).hexdigest()
+    res = resources.files("blurbench").joinpath("data", _PACKAGE_DETECTOR)
+    return hashlib.sha256(res.read_bytes()).hexdigest() if res.is_file() else "none"
 
 
 def bench_slam(suites: tuple[str, ...] = ("kitchen", "demo"), seeds: int = 3, rows: tuple[str, ...] | None = None,

@@ -366,6 +366,12 @@ ARNIQA_BLURRY_THRESHOLD = 0.81
 """The authors' "blurry" level on the ARNIQA-CSIQ scale (BRIEF §3)."""
 ARNIQA_FAIL_SCORE = 0.45
 """The authors' "severely blurry" level of the deblurring failure test, ARNIQA-CSIQ scale."""
+DEFAULT_THRESHOLD_POLICY = "relative"
+"""The threshold policy when neither the options nor the detector file name one."""
+DEFAULT_RELATIVE_RATIO = 0.8
+"""The relative policy's ratio when neither the options nor the detector file give one."""
+DEFAULT_RELATIVE_PERCENTILE = 90.0
+"""The relative policy's percentile when neither the options nor the detector file give one."""
 DEFAULT_FAIL_FRACTION = ARNIQA_FAIL_SCORE / ARNIQA_BLURRY_THRESHOLD
 """0.45 / 0.81: the severe level as a fraction of the blurry threshold, carried over to other detectors."""
 MAX_LAPLACIAN_RATIO = 0.99
@@ -475,16 +481,21 @@ class FrontendConfig:
                                         "assume all frames are blurry)", choices=BLUR_HANDLING)
     detector: str | None = _f(None, "detector.json from `blurbench rank-metrics` (unset: the committed "
                                     "reports/study/detector.json)")
-    threshold_policy: str = _f("relative", "blur threshold policy: relative (blurry below relative_ratio x the "
-                                           "relative_percentile-th percentile of the recent frames' sharpness; "
-                                           "default, because a threshold calibrated on other images misfires on a "
-                                           "new scene: see `blurbench bench slam`) or fixed (the detector's "
-                                           "calibrated threshold, as in the paper)", choices=THRESHOLD_POLICIES)
-    relative_ratio: float = _f(0.8, "threshold_policy=relative: blurry when sharpness < ratio x the running "
-                                    "statistic")
+    threshold_policy: str | None = _f(None, "blur threshold policy (unset: the detector file's threshold_policy, "
+                                            "which the study chose by its rule: relative for the committed detector; "
+                                            f"{DEFAULT_THRESHOLD_POLICY} for a file without one): relative (blurry "
+                                            "below relative_ratio x the relative_percentile-th percentile of the "
+                                            "recent frames' sharpness; a threshold calibrated on other images "
+                                            "misfires on a new scene: reports/study/ranking.md) or fixed (the "
+                                            "detector's calibrated threshold, as in the paper)",
+                                      choices=THRESHOLD_POLICIES)
+    relative_ratio: float | None = _f(None, "threshold_policy=relative: blurry when sharpness < ratio x the running "
+                                            "statistic (unset: the detector file's calibrated ratio; "
+                                            f"{DEFAULT_RELATIVE_RATIO} for a file without one)")
     relative_window: int = _f(30, "threshold_policy=relative: frames in the running statistic")
-    relative_percentile: float = _f(90.0, "threshold_policy=relative: percentile of the window taken as the sharp "
-                                          "level")
+    relative_percentile: float | None = _f(None, "threshold_policy=relative: percentile of the window taken as the "
+                                                 "sharp level (unset: the detector file's; "
+                                                 f"{DEFAULT_RELATIVE_PERCENTILE:g} for a file without one)")
     relative_warmup: int = _f(5, "threshold_policy=relative: frames scored before it replaces the detector's fixed "
                                  "threshold")
     fail_fraction: float = _f(DEFAULT_FAIL_FRACTION, "failure test: the 'severely blurry' level as a fraction of "
@@ -519,7 +530,7 @@ class FrontendConfig:
         self.deblurrer = self.deblurrer.strip().lower()
         if self.blur_handling not in BLUR_HANDLING:
             raise ConfigError(f"blur_handling must be one of {', '.join(BLUR_HANDLING)}, not {self.blur_handling!r}")
-        if self.threshold_policy.strip().lower() not in THRESHOLD_POLICIES:
+        if self.threshold_policy is not None and self.threshold_policy.strip().lower() not in THRESHOLD_POLICIES:
             import difflib
 
             close = difflib.get_close_matches(self.threshold_policy.strip().lower(), THRESHOLD_POLICIES, n=1)
@@ -575,14 +586,31 @@ class FrontendConfig:
         section = self.deblurrer_sections().get(self.deblurrer_key)
         return {} if section is None else {f.name: getattr(section, f.name) for f in dataclasses.fields(section)}
 
-    def make_policy(self):
-        """The :class:`blurbench.slam.frontend.ThresholdPolicy` these options describe."""
+    def policy_options(self, detector: Any = None) -> dict[str, Any]:
+        """The threshold policy these options describe for ``detector`` (a
+        :class:`blurbench.slam.frontend.Detector` or None): ``{"name", ...its options}``. Unset options come from
+        the detector file's ``threshold_policy`` (what its study found to hold on unseen sources), then the
+        defaults ``DEFAULT_THRESHOLD_POLICY``, ``DEFAULT_RELATIVE_RATIO``, ``DEFAULT_RELATIVE_PERCENTILE``."""
+        rec = (getattr(detector, "recommended_policy", None) if detector is not None else None) or {}
+        name = (self.threshold_policy or rec.get("name") or DEFAULT_THRESHOLD_POLICY).strip().lower()
+        if name != "relative":
+            return {"name": name}
+        same = rec.get("name") == "relative"
+
+        def pick(mine, key, default):
+            return mine if mine is not None else (rec.get(key) if same and rec.get(key) is not None else default)
+
+        return {"name": "relative", "ratio": float(pick(self.relative_ratio, "ratio", DEFAULT_RELATIVE_RATIO)),
+                "window": self.relative_window,
+                "percentile": float(pick(self.relative_percentile, "percentile", DEFAULT_RELATIVE_PERCENTILE)),
+                "warmup": self.relative_warmup}
+
+    def make_policy(self, detector: Any = None):
+        """The :class:`blurbench.slam.frontend.ThresholdPolicy` of :meth:`policy_options`."""
         from .frontend import create_threshold_policy
 
-        if self.threshold_policy.strip().lower() == "relative":
-            return create_threshold_policy("relative", ratio=self.relative_ratio, window=self.relative_window,
-                                           percentile=self.relative_percentile, warmup=self.relative_warmup)
-        return create_threshold_policy(self.threshold_policy)
+        opts = self.policy_options(detector)
+        return create_threshold_policy(opts.pop("name"), **opts)
 
     def make_deblurrer(self):
         """The deblurrer these options select (:func:`blurbench.slam.deblur.create_deblurrer`) with its options."""

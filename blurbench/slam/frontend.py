@@ -169,6 +169,12 @@ class Detector:
         """The calibrated threshold on the sharpness scale: blurry when ``sharpness < sharpness_threshold``."""
         return self.sharpness(self.threshold)
 
+    @property
+    def recommended_policy(self) -> dict[str, Any] | None:
+        """The file's ``threshold_policy`` (the policy its study found to hold on unseen sources: ``name``, and for
+        ``relative`` its ``ratio`` and ``percentile``), or None."""
+        return self.info.get("threshold_policy")
+
     def is_blurry(self, score: float) -> bool:
         """The fixed rule of the file (``blurry_when`` relative to ``threshold``)."""
         return self.sharpness(score) < self.sharpness_threshold
@@ -388,7 +394,7 @@ class Router:
             detector = Detector.from_json(self.config.detector) if self.config.detector else Detector.default()
         self.detector = detector
         self.deblurrer = deblurrer if deblurrer is not None or mode == "off" else self.config.make_deblurrer()
-        self.policy = policy or self.config.make_policy()
+        self.policy = policy or self.config.make_policy(detector)
 
     def fail_threshold(self, blurry_threshold: float) -> float:
         """The severe level on the sharpness scale for a blurry threshold (``fail_score`` when set)."""

@@ -223,7 +223,7 @@ class RunOutputs:
             "detector": None if detector is None else {
                 "metric": detector.metric, "calibrated_threshold": detector.threshold,
                 "blurry_when": detector.blurry_when, "source": detector.source,
-                "policy": self.cfg.threshold},
+                "policy": self.cfg.frontend.policy_options(detector)},
             "exposure_fraction": exposure_fraction, "frame_period_s": frame_period_s,
             "versions": {"blurbench": __version__, "python": platform.python_version(), "torch": torch.__version__,
                          "numpy": np.__version__},
