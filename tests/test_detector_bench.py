@@ -142,6 +142,13 @@ def test_the_committed_studys_detector_is_rebuilt_as_rank_metrics_wrote_it(tmp_p
     assert (mine.metric, mine.threshold, mine.calibration, mine.consistency, mine.accuracy, mine.data) == (
         ref.metric, ref.threshold, ref.calibration, ref.consistency, ref.accuracy, ref.data)
     assert mine.created == ref.created  # the study's time: the file's bytes do not change between invocations
+    pick = ("name", "ratio", "percentile", "held_out")  # the policy the study chose, at this metric's own ratio
+    assert {k: mine.threshold_policy.get(k) for k in pick} == {k: ref.threshold_policy.get(k) for k in pick}
+    # the study's own detector joins the top by consistency when it is not among them
+    dets = D.study_detectors(st, top=2, learned=False)
+    assert [d.metric for d in dets][:2] == [r["metric"] for r in st.ranking[:2]]
+    assert ref.metric in [d.metric for d in dets]
+    assert all(d.file.threshold_policy["name"] == ref.threshold_policy["name"] for d in dets)
 
 
 def test_the_learned_detector_takes_its_sidecars_threshold_when_the_study_did_not_score_it(tmp_path):

@@ -5,10 +5,13 @@ outcome (issue 13, part 4) — a benchmark, not a test.
    consistency), ``scores.csv`` (each pair's sharp and blurred score per metric), and when present ``detection.csv``
    (pooled unpaired AUC, maximum balanced accuracy, leave-one-source-out worst), ``transfer.csv`` and the study's
    ``detector.json`` (its ``created`` time).
-2. :func:`study_detectors` takes the top ``top`` metrics of ``ranking.csv`` and, with ``learned``, the shipped learned
+2. :func:`study_detectors` takes the top ``top`` metrics of ``ranking.csv``, the study's own detector (the metric its
+   rule chose, ``detector.json``) and, with ``learned``, the shipped learned
    detector ``learned_cnn`` (:mod:`blurbench.metrics.learned`), and builds one :class:`DetectorFile` each — the one
-   owner of the ``detector.json`` format. A metric the study scored is calibrated exactly as ``rank-metrics``
-   calibrates its winner (:func:`blurbench.metrics.study.calibrate_threshold` on the study's pair scores, the same
+   owner of the ``detector.json`` format. Each carries the threshold policy the study chose (``threshold_policy``:
+   for ``relative``, the metric's own calibrated ratio from ``detection.csv``), so every detector runs as the study
+   would deploy it. A metric the study scored is calibrated exactly as ``rank-metrics``
+   calibrates its detector (:func:`blurbench.metrics.study.calibrate_threshold` on the study's pair scores, the same
    fields, ``transfer`` from ``transfer.csv``; ``sources`` is left out: it needs the scores of the study's unpaired
    labelled images, which the study folder does not keep), so the study's top-1 file equals the study's own
    ``detector.json`` in metric, threshold and calibration. ``learned_cnn``, when the study did not score it (it is a
@@ -178,6 +181,12 @@ class Study:
     created: str | None
     """The study's ``detector.json`` ``created`` time (None when absent)."""
     pairs: int
+    chosen: str | None = None
+    """The metric of the study's ``detector.json`` (chosen by the study's rule), None when absent."""
+    policy: dict[str, Any] | None = None
+    """The study's ``detector.json`` ``threshold_policy`` (the policy its rule chose), None when absent."""
+    policy_held_out: dict[str, dict[str, dict[str, Any]]] | None = None
+    """Per metric, per held-out source: the ``policy_transfer.csv`` rows of the study's policy."""
 
 
 def _float(v: Any) -> float | None:
@@ -230,7 +239,8 @@ def read_study(path: str | Path) -> Study:
     detection: dict[str, dict[str, Any]] = {}
     if (root / "detection.csv").is_file():
         for r in _read_csv(root / "detection.csv", ("metric", "auc")):
-            detection[r["metric"]] = {k: _float(r.get(k)) for k in ("auc", "max_balanced_accuracy", "loso_worst")}
+            detection[r["metric"]] = {k: _float(r.get(k)) for k in ("auc", "max_balanced_accuracy", "loso_worst",
+                                                                     "relative_ratio")}
             detection[r["metric"]]["loso_worst_source"] = r.get("loso_worst_source") or None
     transfer: dict[str, dict[str, dict[str, Any]]] = {}
     if (root / "transfer.csv").is_file():
@@ -243,12 +253,23 @@ def read_study(path: str | Path) -> Study:
                 "threshold": _float(r["threshold"]), "sharp": int(float(r["sharp"] or 0)),
                 "blurry": int(float(r["blurry"] or 0)),
                 **{k: _float(r[k]) for k in ("tpr", "tnr", "balanced_accuracy")}}
-    created = None
+    created = chosen = policy = None
     if (root / "detector.json").is_file():
         from ..metrics.detector import DetectorFile
 
-        created = DetectorFile.load(root / "detector.json", registry=False).created
-    return Study(root, ranking, scores, detection, transfer, created, len(pair_names))
+        own = DetectorFile.load(root / "detector.json", registry=False)
+        created, chosen, policy = own.created, own.metric, own.threshold_policy
+    held: dict[str, dict[str, dict[str, Any]]] = {}
+    if policy is not None and (root / "policy_transfer.csv").is_file():
+        level = "threshold" if policy["name"] == "fixed" else "ratio"
+        for r in _read_csv(root / "policy_transfer.csv", ("metric", "tested_on", "policy", level, "tpr", "tnr",
+                                                          "balanced_accuracy", "sharp", "blurry")):
+            if r["policy"] == policy["name"]:
+                held.setdefault(r["metric"], {})[r["tested_on"]] = {
+                    "policy": r["policy"], level: _float(r[level]), "sharp": int(float(r["sharp"] or 0)),
+                    "blurry": int(float(r["blurry"] or 0)), **{k: _float(r[k]) for k in ("tpr", "tnr",
+                                                                                          "balanced_accuracy")}}
+    return Study(root, ranking, scores, detection, transfer, created, len(pair_names), chosen, policy, held)
 
 
 @dataclass(frozen=True)
@@ -299,10 +320,32 @@ def _from_study(study: Study, metric: str, rank: int | None) -> StudyDetector:
         consistency=None if row is None else row["consistency"], accuracy=None if row is None else row["accuracy"],
         effect_size=None if row is None else row["effect_size"], created=study.created, blurbench=__version__,
         data=tuple(sorted(set(src))),
-        transfer={"method": TRANSFER_METHOD, "held_out": held} if held else None)
+        transfer={"method": TRANSFER_METHOD, "held_out": held} if held else None,
+        threshold_policy=_study_policy(study, spec.name))
     det = study.detection.get(metric, {})
     return StudyDetector(spec.name, f, "study", rank, det.get("auc"), det.get("max_balanced_accuracy"),
                          det.get("loso_worst"))
+
+
+def _study_policy(study: Study, metric: str) -> dict[str, Any] | None:
+    """``metric``'s ``threshold_policy`` under the policy the study's rule chose: ``relative`` at the metric's own
+    calibrated ratio (``detection.csv`` ``relative_ratio``) and the study's percentile, or ``fixed``; None when the
+    study records no policy (the SLAM's defaults then apply)."""
+    from ..metrics.detector import POLICY_METHOD
+
+    pol = study.policy
+    if pol is None:
+        return None
+    rec: dict[str, Any] = {"name": pol["name"], "method": pol.get("method", POLICY_METHOD)}
+    if "min_blur_px" in pol:
+        rec["min_blur_px"] = pol["min_blur_px"]
+    if pol["name"] == "relative":
+        ratio = (study.detection.get(metric) or {}).get("relative_ratio")
+        if ratio is None:
+            return None
+        rec.update(ratio=ratio, percentile=pol["percentile"])
+    rec["held_out"] = (study.policy_held_out or {}).get(metric, {})
+    return rec
 
 
 def _from_sidecar() -> StudyDetector:
@@ -327,17 +370,20 @@ def _from_sidecar() -> StudyDetector:
 
 
 def study_detectors(study: Study, top: int = 5, learned: bool = True) -> list[StudyDetector]:
-    """The study's top ``top`` metrics by consistency, plus ``learned_cnn`` with ``learned`` (module docstring)."""
+    """The study's top ``top`` metrics by consistency, the study's own detector (its ``detector.json`` metric, chosen
+    by the study's rule) when it is not among them, plus ``learned_cnn`` with ``learned`` (module docstring)."""
     if top < 1 and not learned:
         raise ConfigError("nothing to benchmark: --top is below 1 and the learned detector is off")
     chosen = [r["metric"] for r in study.ranking if r["metric"] in study.scores][:max(0, top)]
     if len(chosen) < top:
         raise DataFormatError(study.path / "ranking.csv", f"asked for the top {top} metrics but the study ranks "
                               f"{len(chosen)} with scores in scores.csv", expected="a full rank-metrics output")
-    out = [_from_study(study, m, k + 1) for k, m in enumerate(chosen)]
+    ranks = [r["metric"] for r in study.ranking]
+    if study.chosen and study.chosen not in chosen and study.chosen in study.scores:
+        chosen.append(study.chosen)  # the study's own detector (its rule's choice), beside the top by consistency
+    out = [_from_study(study, m, ranks.index(m) + 1 if m in ranks else None) for m in chosen]
     if learned and LEARNED not in chosen:
         if LEARNED in study.scores:
-            ranks = [r["metric"] for r in study.ranking]
             out.append(_from_study(study, LEARNED, ranks.index(LEARNED) + 1 if LEARNED in ranks else None))
         else:
             from ..metrics import REGISTRY
