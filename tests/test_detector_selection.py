@@ -146,3 +146,17 @@ def test_the_committed_detector_is_what_the_rule_picks_from_the_committed_study(
     assert min(v["balanced_accuracy"] for v in ho.values()) == pytest.approx(
         next(float(r[f"{c['policy']}_loso_worst"]) for r in summary if r["metric"] == c["metric"]))
     assert all(math.isfinite(v["balanced_accuracy"]) for v in ho.values())
+
+
+def test_selection_stability_counts_how_often_the_rule_picks_each_metric():
+    from blurbench.metrics.rank import selection_stability
+
+    clear, ctx_clear = _two_scenes()
+    rng = np.random.default_rng(1)
+    noisy = {k: (s * rng.uniform(0.5, 1.5, len(s)), b * rng.uniform(0.7, 1.9, len(b))) for k, (s, b) in clear.items()}
+    ctx_noisy = {k: np.concatenate(v) for k, v in noisy.items()}
+    study = {"summary": [_row("teng", 0.5, 1.0), _row("tenv", 0.5, 0.7)],
+             "policy_inputs": {"teng": (clear, ctx_clear), "tenv": (noisy, ctx_noisy)}}
+    st = selection_stability(study, _ranking(teng=1.0, tenv=2.0), ["demo"], n_boot=40, seed=0)
+    assert st["teng"] == {"chosen": 1.0, "resamples": 40} and "tenv" not in st
+    assert selection_stability({"summary": [], "policy_inputs": {}}, [], ["demo"]) == {}

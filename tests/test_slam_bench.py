@@ -150,7 +150,10 @@ def test_a_new_default_detector_reruns_the_rows_that_use_it_and_only_those(monke
     rows = {"default": B.Row("default", "ours"), "off": B.Row("off", "ours", {"blur_handling": "off"}),
             "own": B.Row("own", "ours", {"frontend.detector": "x.json"}), "cv": B.Row("opencv", "opencv")}
     before = {k: B._run_key(r, tmp_path, {"width": 320}, 0) for k, r in rows.items()}
-    det.write_text(det.read_text().replace("}", ', "created": "another study"}', 1))
+    d = json.loads(det.read_text())
+    det.write_text(json.dumps({**d, "created": "another time"}))  # the same routing: the same runs
+    assert {k: B._run_key(r, tmp_path, {"width": 320}, 0) for k, r in rows.items()} == before
+    det.write_text(json.dumps({**d, "threshold": d["threshold"] * 1.01}))
     after = {k: B._run_key(r, tmp_path, {"width": 320}, 0) for k, r in rows.items()}
     assert before["default"] != after["default"]
     assert all(before[k] == after[k] for k in ("off", "own", "cv"))

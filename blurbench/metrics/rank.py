@@ -18,7 +18,8 @@ Outputs (``--out DIR``): ``scores.csv`` (pair, metric, sharp_score, blur_score),
 (the format: :mod:`blurbench.metrics.detector`; the metric and threshold policy chosen by :func:`select_detector`,
 whose rule is :data:`SELECTION_RULE` — not simply the highest consistency, which is the paper's choice but whose
 fixed threshold does not transfer to unseen sources); the detector-user study (:func:`write_detector_study`):
-``detection.csv`` / ``.md``, ``by_source.csv``, ``by_amount.csv``, ``transfer.csv``, ``policy_transfer.csv``, ``robustness.csv``,
+``detection.csv`` / ``.md``, ``by_source.csv``, ``by_amount.csv``, ``transfer.csv``, ``policy_transfer.csv``,
+``selection_stability.csv`` (:func:`selection_stability`), ``robustness.csv``,
 ``timing.csv``, ``roc_by_source.png``, ``accuracy_vs_amount.png``, ``transfer.png``. ``ranking_by_group.csv`` also
 groups by graded amount (pairs.csv ``amount_px``), by type × amount and by sensor condition.
 """
@@ -303,6 +304,12 @@ def rank_metrics(pairs: list[Pair], out_dir: str | Path, metrics: list[str] | No
 
     data_sources = sorted({p.source for p in pairs})
     choice = select_detector(study["summary"], ranking, data_sources)
+    stability = selection_stability(study, ranking, data_sources, seed=seed) if choice else {}
+    if stability:
+        _write_csv(out / "selection_stability.csv",
+                   [{"metric": k, "chosen_fraction": v["chosen"], "resamples": v["resamples"]}
+                    for k, v in sorted(stability.items(), key=lambda kv: -kv[1]["chosen"])],
+                   ["metric", "chosen_fraction", "resamples"])
     best = next((r for r in ranking if r["metric"] == choice["metric"]), None) if choice else None
     detector = None
     if best is not None:
@@ -326,7 +333,7 @@ def rank_metrics(pairs: list[Pair], out_dir: str | Path, metrics: list[str] | No
         write_text_atomic(out / "roc.csv", "false_positive_rate,true_positive_rate\n" +
                           "".join(f"{a!r},{b!r}\n" for a, b in zip(th.roc_fpr, th.roc_tpr)))
         _plots(out, ranking, native, th, m)
-    write_text_atomic(out / "ranking.md", ranking_markdown(ranking, len(pairs), detector))
+    write_text_atomic(out / "ranking.md", ranking_markdown(ranking, len(pairs), detector, stability))
     timed = []
     if timing and files:
         timed = time_metrics(names, pairs[0].sharp if pairs else files[0], progress=progress)
@@ -404,6 +411,47 @@ def select_detector(summary: list[dict[str, Any]], ranking: list[dict[str, Any]]
             "excluded": excluded}
 
 
+SELECTION_BOOTSTRAP = 200
+"""Bootstrap resamples of :func:`selection_stability`."""
+
+
+def selection_stability(study: dict[str, Any], ranking: list[dict[str, Any]], data_sources: list[str],
+                        n_boot: int = SELECTION_BOOTSTRAP, seed: int = 0) -> dict[str, dict[str, Any]]:
+    """How often :func:`select_detector` picks each metric when each held-out source's judged images are resampled
+    with replacement (sharp and blurry separately, the same draw for every metric; each source's context, the
+    reference of the relative policy, kept): ``{metric: {"chosen": fraction, "resamples": n}}`` over the metrics
+    picked at least once. A choice picked in most resamples is the study's; one that changes with the draw is not."""
+    from .study import policy_transfer
+
+    inputs = study.get("policy_inputs") or {}
+    if not inputs:
+        return {}
+    base = {r["metric"]: r for r in study["summary"]}
+    lengths = {m: {k: (len(v[0]), len(v[1])) for k, v in src.items()} for m, (src, _) in inputs.items()}
+    shape = max(lengths.values(), key=lambda d: sum(a + b for a, b in d.values()))
+    same = [m for m in inputs if lengths[m] == shape]  # metrics defined on the same images share the draw
+    rng = np.random.default_rng(seed)
+    counts: dict[str, int] = {}
+    for _ in range(n_boot):
+        draw = {k: (rng.integers(0, a, a), rng.integers(0, b, b)) for k, (a, b) in shape.items()}
+        summary = []
+        for r in study["summary"]:
+            m = r["metric"]
+            if m not in same:
+                summary.append({k: v for k, v in r.items() if k not in ("fixed_loso_worst", "relative_loso_worst")})
+                continue
+            src, ctx = inputs[m]
+            pt = policy_transfer({k: (v[0][draw[k][0]], v[1][draw[k][1]]) for k, v in src.items()}, ctx)
+            row = dict(base[m])
+            for pol in ("fixed", "relative"):
+                row[f"{pol}_loso_worst"] = min(v[pol]["balanced_accuracy"] for v in pt["held_out"].values())
+            summary.append(row)
+        c = select_detector(summary, ranking, data_sources)
+        if c is not None:
+            counts[c["metric"]] = counts.get(c["metric"], 0) + 1
+    return {m: {"chosen": n / n_boot, "resamples": n_boot} for m, n in counts.items()}
+
+
 def _policy_record(policy: str, pt: dict[str, Any] | None) -> dict[str, Any] | None:
     """``detector.json`` ``threshold_policy`` for the chosen metric's policy transfer ``pt``."""
     if pt is None:
@@ -466,7 +514,8 @@ def _write_csv(path: Path, rows: list[dict[str, Any]], cols: list[str]) -> None:
     write_text_atomic(path, buf.getvalue())
 
 
-def ranking_markdown(ranking: list[dict[str, Any]], n_pairs: int, detector: DetectorFile | None) -> str:
+def ranking_markdown(ranking: list[dict[str, Any]], n_pairs: int, detector: DetectorFile | None,
+                     stability: dict[str, dict[str, Any]] | None = None) -> str:
     def f(v, d=2):
         return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{d}f}"
 
@@ -503,6 +552,12 @@ def ranking_markdown(ranking: list[dict[str, Any]], n_pairs: int, detector: Dete
                           f"{f(c['consistency'])} |" for c in sel["candidates"]]
             if sel["excluded"]:
                 lines += ["", "Not eligible: " + "; ".join(f"{k} ({v})" for k, v in sel["excluded"].items()) + "."]
+        if stability:
+            top = sorted(stability.items(), key=lambda kv: -kv[1]["chosen"])[:5]
+            n = next(iter(stability.values()))["resamples"]
+            lines += ["", f"Stability of the choice ({n} bootstrap resamples of each source's images, "
+                          "`selection_stability.csv`): " + ", ".join(f"{k} {100 * v['chosen']:.0f} %" for k, v in top)
+                      + "."]
     return "\n".join(lines) + "\n"
 
 
@@ -739,7 +794,7 @@ def detector_study(images: list[LabelledImage], values: dict[str, dict[str, floa
 
     pair_accuracy = pair_accuracy or {}
     out: dict[str, Any] = {"summary": [], "by_source": [], "by_amount": [], "transfer": [], "robustness": [],
-                           "roc": {}, "policy_transfer": {}}
+                           "roc": {}, "policy_transfer": {}, "policy_inputs": {}}
     labels = np.array([x.label for x in images])
     sources = np.array([x.source for x in images])
     types = np.array([x.blur_type for x in images])
@@ -793,8 +848,10 @@ def detector_study(images: list[LabelledImage], values: dict[str, dict[str, floa
                   for src in sorted(set(sources.tolist()))}
         pt_src = {k: v for k, v in pt_src.items() if len(v[0]) and len(v[1]) and len(v[0]) + len(v[1]) >= LOSO_MIN_IMAGES}
         if len(pt_src) >= 2:
-            pt = policy_transfer(pt_src, {k: h[ok & (sources == k)] for k in pt_src})
+            pt_ctx = {k: h[ok & (sources == k)] for k in pt_src}
+            pt = policy_transfer(pt_src, pt_ctx)
             out["policy_transfer"][m] = pt
+            out["policy_inputs"][m] = (pt_src, pt_ctx)
             for pol in ("fixed", "relative"):
                 ba = {k: v[pol]["balanced_accuracy"] for k, v in pt["held_out"].items()}
                 worst = min(ba, key=ba.get)
@@ -884,14 +941,19 @@ def detection_markdown(summary: list[dict[str, Any]], study: dict[str, Any], ord
              f"while the threshold is calibrated on all the others (sources of ≥ {LOSO_MIN_IMAGES} images). "
              "Detection limit: the smallest graded blur amount (px) from which on ≥ 90 % of blurred images are "
              "called blurry at the threshold that keeps 90 % of the graded sharp images sharp. False blurry: sharp "
-             "images called blurry at the threshold calibrated on clean pairs. Time: median per frame, milliseconds.", "",
-             "| metric | AUC | max BA | LOSO worst (source) | limit px (motion / defocus / mixed) | false blurry "
-             "clean / noise / jpeg / noise+jpeg | ms 320×240 | ms 640×480 |",
-             "|---|---:|---:|---|---|---|---:|---:|"]
+             "images called blurry at the threshold calibrated on clean pairs. Time: median per frame, milliseconds. "
+             f"Held-out worst, fixed / relative: the two threshold policies left-one-source-out on the same images "
+             f"(sources with both classes, blur ≥ {POLICY_MIN_BLUR_PX:g} px; relative: each image against the "
+             "percentile of its own source, the ratio calibrated on the others; `policy_transfer.csv`) — what the "
+             "detector selection (`ranking.md`) reads.", "",
+             "| metric | AUC | max BA | LOSO worst (source) | held-out worst, fixed / relative | limit px (motion / "
+             "defocus / mixed) | false blurry clean / noise / jpeg / noise+jpeg | ms 320×240 | ms 640×480 |",
+             "|---|---:|---:|---|---|---|---|---:|---:|"]
     for r in summary:
         lines.append(
             f"| {r['metric']} | {f(r.get('auc'))} | {f(r.get('max_balanced_accuracy'))} | "
-            f"{f(r.get('loso_worst'))} ({r.get('loso_worst_source', '—')}) | {f(r.get('detection_limit_px'), 1)} "
+            f"{f(r.get('loso_worst'))} ({r.get('loso_worst_source', '—')}) | {f(r.get('fixed_loso_worst'))} / "
+            f"{f(r.get('relative_loso_worst'))} | {f(r.get('detection_limit_px'), 1)} "
             f"({f(r.get('detection_limit_motion_px'), 1)} / {f(r.get('detection_limit_defocus_px'), 1)} / "
             f"{f(r.get('detection_limit_mixed_px'), 1)}) | {f(r.get('false_blurry_clean'), 2)} / "
             f"{f(r.get('false_blurry_noise'), 2)} / {f(r.get('false_blurry_jpeg'), 2)} / "
@@ -905,7 +967,7 @@ def detection_markdown(summary: list[dict[str, Any]], study: dict[str, Any], ord
             if t["metric"] == best:
                 lines.append(f"| {t['calibrated_on']} | {t['tested_on']} | {t['sharp']} | {t['blurry']} | "
                              f"{f(t['tpr'])} | {f(t['tnr'])} | {f(t['balanced_accuracy'])} |")
-    lines += ["", "Tables: detection.csv, by_source.csv, by_amount.csv, transfer.csv, robustness.csv, timing.csv; "
+    lines += ["", "Tables: detection.csv, by_source.csv, by_amount.csv, transfer.csv, policy_transfer.csv, robustness.csv, timing.csv; "
                   "plots: roc_by_source.png, accuracy_vs_amount.png, transfer.png."]
     return "\n".join(lines) + "\n"
 
