@@ -497,7 +497,8 @@ def cmd_rank_metrics(args: argparse.Namespace) -> int:
                  labelled=labelled, timing=not args.no_timing)
     print((Path(args.out) / "ranking.md").read_text())
     print(f"wrote scores.csv, ranking.csv, ranking_by_group.csv, ranking.md, the detector study (detection.csv/.md, "
-          f"by_source.csv, by_amount.csv, transfer.csv, robustness.csv, timing.csv), plots, detector.json and "
+          f"by_source.csv, by_amount.csv, transfer.csv, policy_transfer.csv, selection_stability.csv, robustness.csv, "
+          f"timing.csv), plots, detector.json and "
           f"config.yaml to {args.out}")
     return 0
 
@@ -916,7 +917,14 @@ def build_parser() -> argparse.ArgumentParser:
     db.set_defaults(func=cmd_deblur)
 
     rk = sub.add_parser("rank-metrics", help="rank metrics by the paper's consistency score on sharp/blurry pairs and "
-                                            "write detector.json")
+                                            "write detector.json",
+                        description="Ranks the panel by the paper's consistency, computes the detector-user "
+                                    "statistics (unpaired AUC, threshold transfer, both threshold policies on "
+                                    "held-out sources, detection limit, robustness, time per frame) and writes the "
+                                    "detector.json that `blurbench slam` loads: the metric and threshold policy "
+                                    "chosen by the documented rule (blurbench.metrics.rank.SELECTION_RULE: the best "
+                                    "worst case on held-out sources among metrics not trained on them), with the "
+                                    "rule's candidates and its stability under bootstrap resampling.")
     _add_common(rk)
     rk.add_argument("--pairs", required=True, action="append", metavar="DIR|SEQ",
                     help="pair dataset (pairs.csv, or sharp/ + blur/ folders), or a sequence with --sharp-frames; "
@@ -1127,8 +1135,10 @@ def build_parser() -> argparse.ArgumentParser:
                                             "through blurbench slam: ATE and held-out PSNR per detector, rank "
                                             "correlation with consistency (writes reports/bench/detectors-slam.json)",
                           description="Reads a `blurbench rank-metrics` folder (ranking.csv, scores.csv), writes one "
-                                      "detector.json per chosen metric (calibrated on the study's pair scores as "
-                                      "rank-metrics calibrates its winner; learned_cnn, when the study did not score "
+                                      "detector.json per chosen metric (the top by consistency and the study's own "
+                                      "detector; calibrated on the study's pair scores as rank-metrics calibrates "
+                                      "its detector, with the study's threshold policy at the metric's own ratio; "
+                                      "learned_cnn, when the study did not score "
                                       "it, with its sidecar's validation threshold), runs the suite's default and off "
                                       "rows plus one row per detector on the same frames and seeds (finished runs in "
                                       "--work are reused), and reports Spearman's rho between consistency and each "

@@ -151,8 +151,6 @@ def test_a_new_default_detector_reruns_the_rows_that_use_it_and_only_those(monke
             "own": B.Row("own", "ours", {"frontend.detector": "x.json"}), "cv": B.Row("opencv", "opencv")}
     before = {k: B._run_key(r, tmp_path, {"width": 320}, 0) for k, r in rows.items()}
     d = json.loads(det.read_text())
-    det.write_text(json.dumps({**d, "created": "another time"}))  # the same routing: the same runs
-    assert {k: B._run_key(r, tmp_path, {"width": 320}, 0) for k, r in rows.items()} == before
     det.write_text(json.dumps({**d, "threshold": d["threshold"] * 1.01}))
     after = {k: B._run_key(r, tmp_path, {"width": 320}, 0) for k, r in rows.items()}
     assert before["default"] != after["default"]

@@ -410,9 +410,8 @@ def targets(suite: str, agg: dict[str, dict[str, Any]], results) -> dict[str, An
 
 def _run_key(row: Row, seq_path: Path, base: dict[str, Any], seed: int) -> str:
     """What a finished run must match to be reused: the row, input, options, seed and, for a row that routes by
-    the committed detector (our system, blur_handling detector, no detector file of its own), the SHA-256 of what
-    that file routes by (:func:`_default_detector_sha256`) — so a new default detector reruns those rows and only
-    those."""
+    the committed detector (our system, blur_handling detector, no detector file of its own), that file's SHA-256
+    (:func:`_default_detector_sha256`) — so a new default detector reruns those rows and only those."""
     d: dict[str, Any] = {"row": asdict(row), "input": str(seq_path), "base": base, "seed": seed}
     opts = {**base, **row.options}
     uses_default = (row.kind == "ours" and str(opts.get("frontend.blur_handling", opts.get("blur_handling", "detector")))
@@ -423,28 +422,17 @@ def _run_key(row: Row, seq_path: Path, base: dict[str, Any], seed: int) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
-ROUTING_FIELDS = ("metric", "lower_better", "threshold", "threshold_policy")
-"""The fields of a ``detector.json`` that decide how frames are routed (a new study's ``created`` time alone does
-not rerun anything)."""
-
-
 def _default_detector_sha256() -> str:
-    """SHA-256 of the :data:`ROUTING_FIELDS` of the detector file ``blurbench slam`` loads by default
-    (:meth:`Detector.default`'s file)."""
+    """SHA-256 of the detector file ``blurbench slam`` loads by default (:meth:`Detector.default`'s file): any
+    change of the file (a new study, even one that only rewrote its ``created`` time) reruns the rows it routes."""
     from importlib import resources
 
     from .frontend import _PACKAGE_DETECTOR, _REPO_DETECTOR
 
     if _REPO_DETECTOR.is_file():
-        text = _REPO_DETECTOR.read_text()
-    else:
-        res = resources.files("blurbench").joinpath("data", _PACKAGE_DETECTOR)
-        if not res.is_file():
-            return "none"
-        text = res.read_text()
-    d = json.loads(text)
-    routing = {k: d.get(k) for k in ROUTING_FIELDS}
-    return hashlib.sha256(json.dumps(routing, sort_keys=True).encode()).hexdigest()
+        return hashlib.sha256(_REPO_DETECTOR.read_bytes()).hexdigest()
+    res = resources.files("blurbench").joinpath("data", _PACKAGE_DETECTOR)
+    return hashlib.sha256(res.read_bytes()).hexdigest() if res.is_file() else "none"
 
 
 def bench_slam(suites: tuple[str, ...] = ("kitchen", "demo"), seeds: int = 3, rows: tuple[str, ...] | None = None,
