@@ -25,6 +25,25 @@ def test_summarize_and_compare_count_only_differences_beyond_the_spread():
     assert not B.compare(one, B.summarize([1.0]))["beyond_spread"]  # one seed has no spread: nothing counts
 
 
+def test_the_paired_criterion_sees_a_consistent_per_seed_difference_the_seed_spread_hides():
+    """Seeds that differ much (the input's burst placement) with a small, consistent effect per seed: unpaired the
+    spreads swamp it, paired it counts; an inconsistent effect of the same mean does not."""
+    base = [1.0, 3.0, 5.0, 2.0]
+    a = [x - 0.2 + e for x, e in zip(base, (0.02, -0.03, 0.01, 0.0))]
+    c = B.compare(B.summarize(a), B.summarize(base), list(zip(a, base)))
+    assert not c["beyond_spread"] and c["paired_beyond_spread"] and c["paired_mean"] == pytest.approx(-0.2)
+    noisy = [x - 0.2 + e for x, e in zip(base, (0.9, -1.0, 0.8, -0.7))]
+    assert not B.compare(B.summarize(noisy), B.summarize(base), list(zip(noisy, base)))["paired_beyond_spread"]
+    two = B.compare(B.summarize(a[:2]), B.summarize(base[:2]), list(zip(a[:2], base[:2])))
+    assert not two["paired_beyond_spread"]  # fewer than PAIRED_MIN_SEEDS seeds: nothing counts
+    results = {"sharp input": {k: _result(x, 20.0) for k, x in enumerate(a)},
+               "off": {k: _result(x, 20.0) for k, x in enumerate(base)}}
+    agg = B.aggregate(results)
+    t = B.targets("kitchen-fast", agg, results)
+    name = "the suite's blur limits tracking: sharp-input control's ATE below off's, beyond the spread"
+    assert t[name]["ok"] is False and t[name]["ok_paired"] is True
+
+
 def _result(ate, psnr, fps=1.0, loops=0):
     return {"ate_rmse_m": ate, "ate_sim3_rmse_m": ate, "heldout_psnr_db": psnr, "fps": fps, "loops": loops,
             "classes": {"sharp": 3}}

@@ -307,6 +307,11 @@ def run_isolated(kind: str, seq_path: str, out: str, options: dict[str, Any]) ->
 # statistics
 
 
+PAIRED_MIN_SEEDS = 3
+"""Seeds both rows need for the paired criterion (:func:`compare`: the mean per-seed difference exceeds the spread of
+the per-seed differences; rows run on the same frames per seed, so the seed-to-seed variation of the input cancels)."""
+
+
 def summarize(values: list[float | None]) -> dict[str, Any] | None:
     """``{"mean", "spread" (sample std; 0 for one value), "min", "max", "n", "values"}`` of the finite values."""
     v = [float(x) for x in values if x is not None and math.isfinite(float(x))]
@@ -332,6 +337,7 @@ def compare(a: dict[str, Any] | None, b: dict[str, Any] | None, paired: list[tup
         out["paired_differences"] = d
         out["paired_mean"] = float(np.mean(d))
         out["paired_spread"] = float(np.std(d, ddof=1)) if len(d) > 1 else 0.0
+        out["paired_beyond_spread"] = bool(len(d) >= PAIRED_MIN_SEEDS and abs(out["paired_mean"]) > out["paired_spread"])
     return out
 
 
@@ -369,26 +375,35 @@ def targets(suite: str, agg: dict[str, dict[str, Any]], results) -> dict[str, An
         return compare(fig(a, f), fig(b, f), _paired(results, a, b, f))
 
     checks: dict[str, Any] = {}
+
+    def check(name: str, a: str, b: str, f: str, better: str, max_ratio: float | None = None) -> None:
+        """A beyond-the-spread target: ``a`` better than ``b`` on ``f`` (``better`` = the sign of a − b that is
+        better: ``lower`` / ``higher``), optionally with a ratio of the means; ``ok`` on the unpaired criterion
+        (the means differ by more than the sum of the spreads), ``ok_paired`` on the paired one."""
+        c = cmp(a, b, f)
+        if c is None:
+            checks[name] = None
+            return
+        sign = -1.0 if better == "lower" else 1.0
+        ratio_ok = max_ratio is None or (c["ratio"] is not None and c["ratio"] <= max_ratio)
+        out = {**c, "ok": bool(sign * c["difference"] > 0 and ratio_ok and c["beyond_spread"])}
+        if "paired_beyond_spread" in c:
+            out["ok_paired"] = bool(sign * c["paired_mean"] > 0 and ratio_ok and c["paired_beyond_spread"])
+        checks[name] = out
+
     if suite == "kitchen-fast":
-        c = cmp("sharp input", "off", ate)
-        checks["the suite's blur limits tracking: sharp-input control's ATE below off's, beyond the spread"] = (
-            None if c is None else {**c, "ok": bool(c["difference"] < 0 and c["beyond_spread"])})
-        c = cmp("learned deblurrer", "default", ate)
-        checks["ATE learned deblurrer vs RL-TV (default), beyond the spread"] = None if c is None else {
-            **c, "ok": bool(c["difference"] < 0 and c["beyond_spread"])}
-        c = cmp("learned deblurrer", "default", "heldout_psnr_db")
-        checks["held-out PSNR learned deblurrer vs RL-TV (default), beyond the spread"] = None if c is None else {
-            **c, "ok": bool(c["difference"] > 0 and c["beyond_spread"])}
+        check("the suite's blur limits tracking: sharp-input control's ATE below off's, beyond the spread",
+              "sharp input", "off", ate, "lower")
+        check("ATE learned deblurrer vs RL-TV (default), beyond the spread", "learned deblurrer", "default", ate,
+              "lower")
+        check("held-out PSNR learned deblurrer vs RL-TV (default), beyond the spread", "learned deblurrer",
+              "default", "heldout_psnr_db", "higher")
     if suite in ("kitchen", "kitchen-fast"):
-        c = cmp("default", "off", ate)
-        checks["ATE default <= 0.9 x off, beyond the spread"] = None if c is None else {
-            **c, "ok": bool(c["ratio"] is not None and c["ratio"] <= 0.9 and c["beyond_spread"])}
-        c = cmp("default", "opencv", ate)
-        checks["ATE default <= 0.8 x OpenCV odometry, beyond the spread"] = None if c is None else {
-            **c, "ok": bool(c["ratio"] is not None and c["ratio"] <= 0.8 and c["beyond_spread"])}
-        c = cmp("rgb-weighted off", "rgb-weighted", ate)
-        checks["RGB-weighted tracking: blur effect (off vs default) beyond the spread"] = None if c is None else {
-            **c, "ok": bool(c["difference"] > 0 and c["beyond_spread"])}
+        check("ATE default <= 0.9 x off, beyond the spread", "default", "off", ate, "lower", max_ratio=0.9)
+        check("ATE default <= 0.8 x OpenCV odometry, beyond the spread", "default", "opencv", ate, "lower",
+              max_ratio=0.8)
+        check("RGB-weighted tracking: blur effect (off vs default) beyond the spread", "rgb-weighted",
+              "rgb-weighted off", ate, "lower")
         c = cmp("default", "off", "heldout_psnr_db")
         checks["held-out PSNR default >= off + 1 dB"] = None if c is None else {
             **c, "ok": bool(c["difference"] >= 1.0)}
@@ -396,9 +411,7 @@ def targets(suite: str, agg: dict[str, dict[str, Any]], results) -> dict[str, An
         checks["throughput >= 0.5 frames/s (whole run)"] = None if f is None else {"mean": f["mean"],
                                                                                    "ok": f["mean"] >= 0.5}
     if suite == "demo":
-        c = cmp("default", "off", ate)
-        checks["ATE gap default vs off beyond the spread"] = None if c is None else {
-            **c, "ok": bool(c["difference"] < 0 and c["beyond_spread"])}
+        check("ATE gap default vs off beyond the spread", "default", "off", ate, "lower")
         lp = fig("default", "loops")
         checks[">= 1 loop closed (every seed)"] = None if lp is None else {"min": lp["min"], "ok": lp["min"] >= 1}
     return checks
@@ -581,5 +594,6 @@ def format_table(payload: dict[str, Any]) -> str:
                      f"{ms(r.get('heldout_psnr_raw_db')):>16}{ms(r.get('heldout_st_lpips'), 1.0, 4):>16}"
                      f"{ms(r.get('fps')):>14}  {cl}")
     for name, c in payload["targets"].items():
-        lines.append(f"target: {name}: " + ("n/a" if c is None else ("ok" if c["ok"] else "MISSED")))
+        paired = "" if c is None or "ok_paired" not in c else f" (paired: {'ok' if c['ok_paired'] else 'missed'})"
+        lines.append(f"target: {name}: " + ("n/a" if c is None else ("ok" if c["ok"] else "MISSED")) + paired)
     return "\n".join(lines)
