@@ -17,7 +17,7 @@ Suites (:data:`SUITES`)
     for 8 ms outside bursts and for the whole 300 ms output interval in bursts (blur paths up to ~55 px at 320×240).
     It exists because the ``kitchen`` suite's blur does not limit tracking (its sharp-input control tracks no better
     than its blurred input, measured: ``reports/bench/slam-kitchen.json``), so no blur handling can show there; here
-    the sharp-input control renders held-out views better on every seed and tracks better on two of three
+    the sharp-input control renders held-out views better on every seed of six and tracks better on five
     (``reports/bench/slam-kitchen-fast.json``); whether that exceeds the spread is the first of its :func:`targets`.
     ``demo`` — *synthetic*: the embedded scene along the whole fr1_desk path at 10 Hz with mixed blur and the
     Kinect-like sensor model (:mod:`blurbench.synth.sensor`); loops close on it.
@@ -29,7 +29,9 @@ frames of a seed; each seed synthesizes its own (noise, burst placement, exposur
 
 Statistics: per row and figure the mean, the sample standard deviation over seeds (the *spread*), min and max. A
 comparison counts only when the two rows' means differ by more than the sum of their spreads (the ±1 σ intervals do
-not overlap); the paired difference per seed is reported beside it.
+not overlap); beside it the paired criterion (:func:`compare`): rows run on the same frames per seed, so the mean of
+the per-seed differences is set against the spread of those differences (≥ :data:`PAIRED_MIN_SEEDS` seeds), which
+the seed-to-seed variation of the input does not inflate. Targets report both (``ok``, ``ok_paired``).
 
 Every run is a fresh child process (its peak memory and time are its own) and writes its result under
 ``work/runs/<suite>/<row>/s<seed>/result.json``; a rerun with the same ``work`` skips finished runs, so an

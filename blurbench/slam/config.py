@@ -679,7 +679,7 @@ class SlamConfig:
                                    "observed (the blurry frame itself; default: on bench slam's kitchen-fast suite, "
                                    "3 seeds, tracking on RL-TV's output raised the ATE on every seed, +0.1 to "
                                    "+1.2 cm, and on the learned deblurrer's it was mixed, -1.4 to +0.5 cm, both "
-                                   "rendering held-out views 0.6-1.8 dB worse: reports/bench/slam-kitchen-fast.json) "
+                                   "rendering held-out views 0.6-1.8 dB worse: reports/bench/slam-kitchen-fast-s3.json) "
                                    "or deblurred (the deblurrer's output, as in the paper; mapping uses it either way)",
                            choices=TRACK_ON)
     blur_aware_tracking: bool = _f(True, "blurry frames: after the plain alignment, re-blur the keyframe with the "
