@@ -261,6 +261,9 @@ def test_rank_metrics_writes_the_detector_study(graded, tmp_path):
     assert det.sources[f"{tmp_path.name}/real_blurry"]["balanced_accuracy"] is None
     # held out "plane", the rest has no sharp image to calibrate on: only the blurry source is held out
     assert set(det.transfer["held_out"]) == {f"{tmp_path.name}/real_blurry"}
+    # one source with both classes: no policy comparison, so the paper's choice at its fixed threshold, said so
+    assert det.threshold_policy["name"] == "fixed" and "no policy comparison" in det.selection["policy_reason"]
+    assert not (st / "policy_transfer.csv").read_text().strip().splitlines()[1:]
     assert res["detection"][0]["metric"] == "test_v2_lapvar"
     groups = {r["group"] for r in csv.DictReader(open(st / "ranking_by_group.csv"))}
     assert {"amount_px=1", "amount_px=4", "condition=noise", "blur_type=motion,amount_px=4"} <= groups

@@ -461,11 +461,10 @@ def _policy_record(policy: str, pt: dict[str, Any] | None) -> dict[str, Any] | N
     if policy == "relative":
         pooled = pt["pooled"]["relative"]
         rec.update(ratio=pooled["ratio"], percentile=pt["percentile"], balanced_accuracy=pooled["balanced_accuracy"])
-    rec["held_out"] = {src: {"policy": pol, **{k: v[pol][k] for k in ("sharp", "blurry", "tpr", "tnr",
-                                                                       "balanced_accuracy")},
-                             ("threshold" if pol == "fixed" else "ratio"):
-                                 v[pol]["threshold" if pol == "fixed" else "ratio"]}
-                       for src, v in pt["held_out"].items() for pol in (policy,)}
+    level = "threshold" if policy == "fixed" else "ratio"
+    rec["held_out"] = {src: {"policy": policy, **{k: v[policy][k] for k in ("sharp", "blurry", "tpr", "tnr",
+                                                                          "balanced_accuracy", level)}}
+                       for src, v in pt["held_out"].items()}
     return rec
 
 
