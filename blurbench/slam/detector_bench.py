@@ -451,6 +451,7 @@ def summarize_detectors(dets: list[StudyDetector], rows: tuple, slam: dict[str, 
         out_dets.append({
             "metric": d.metric, "row": row.name, "study_rank": d.study_rank, "calibrated_on": d.calibrated_on,
             "detector_file": str(paths[k]) if paths else None, "threshold": f.threshold, "rule": f.rule,
+            "relative_ratio": (f.threshold_policy or {}).get("ratio"),
             "consistency": f.consistency, "accuracy": f.accuracy, "effect_size": f.effect_size,
             "calibration_balanced_accuracy": cal.balanced_accuracy if cal else d.max_balanced_accuracy,
             "auc": d.auc, "auc_of": "study pooled unpaired" if d.calibrated_on == "study" else "sidecar validation",
@@ -494,7 +495,8 @@ def bench_detectors(study: str | Path, top: int = 5, learned: bool = True, suite
                "frames": slam["frames"], "seeds": seeds, "resolution": slam["resolution"],
                "study": {"path": str(st.path), "pairs": st.pairs, "created": st.created,
                          "top": top, "learned": learned},
-               "threshold_policy": threshold_policy or "the SLAM default (frontend.threshold_policy)",
+               "threshold_policy": threshold_policy or ("each detector file's threshold_policy: the study's policy "
+                                                        "at the metric's own calibrated ratio"),
                **summarize_detectors(dets, rows, slam, paths),
                "statistics": "mean ± spread over seeds (spread = sample standard deviation); Spearman's rho of the "
                              "study's consistency against each outcome's mean, ties as average ranks, p-value from "
@@ -536,15 +538,16 @@ def format_markdown(p: dict[str, Any]) -> str:
     lines = [f"# Detector proxy vs SLAM outcome — {p['suite']} ({p['data_kind']}, {p['seeds']} seed(s))", "",
              f"Study: `{p['study']['path']}` ({p['study']['pairs']} pairs). Threshold policy: {p['threshold_policy']}. "
              f"{p['frames']} frames per run at {p['resolution'][0]}x{p['resolution'][1]}; {p['statistics']}.", "",
-             f"| detector | study rank | consistency | pair accuracy (%) | AUC | threshold | {ate_label} | "
-             "held-out PSNR (dB) | classes (all seeds) |", "|---|---|---|---|---|---|---|---|---|"]
+             f"| detector | study rank | consistency | pair accuracy (%) | AUC | threshold | relative ratio | "
+             f"{ate_label} | held-out PSNR (dB) | classes (all seeds) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for d in p["detectors"]:
         auc = _num(d["auc"]) + ("" if d["calibrated_on"] == "study" else " (validation)")
         lines.append(f"| {d['metric']} | {d['study_rank'] or '—'} | {_num(d['consistency'])} | "
                      f"{_num(d['accuracy'], 1)} | {auc} | {d['threshold']:.4g} ({d['calibrated_on']}) | "
-                     f"{_ms(d['ate'], 100, 3)} | {_ms(d['heldout_psnr_db'])} | {_classes(d['classes'])} |")
+                     f"{_num(d.get('relative_ratio'))} | {_ms(d['ate'], 100, 3)} | {_ms(d['heldout_psnr_db'])} | "
+                     f"{_classes(d['classes'])} |")
     for r in p["reference"]:
-        lines.append(f"| *{r['row']}* ({r['description']}) | | | | | | {_ms(r['ate'], 100, 3)} | "
+        lines.append(f"| *{r['row']}* ({r['description']}) | | | | | | | {_ms(r['ate'], 100, 3)} | "
                      f"{_ms(r['heldout_psnr_db'])} | {_classes(r['classes'])} |")
     notes = [d for d in p["detectors"] if d["note"]]
     lines += [""] + [f"- {d['metric']}: {d['note']}." for d in notes] + ([""] if notes else [])
