@@ -845,7 +845,8 @@ def detector_study(images: list[LabelledImage], values: dict[str, dict[str, floa
         judged = ok & ((labels == "sharp") | ((labels == "blurry") & ~(grades < POLICY_MIN_BLUR_PX)))
         pt_src = {src: (h[S & judged & (sources == src)], h[B & judged & (sources == src)])
                   for src in sorted(set(sources.tolist()))}
-        pt_src = {k: v for k, v in pt_src.items() if len(v[0]) and len(v[1]) and len(v[0]) + len(v[1]) >= LOSO_MIN_IMAGES}
+        pt_src = {k: v for k, v in pt_src.items()
+                  if len(v[0]) and len(v[1]) and len(v[0]) + len(v[1]) >= LOSO_MIN_IMAGES}
         if len(pt_src) >= 2:
             pt_ctx = {k: h[ok & (sources == k)] for k in pt_src}
             pt = policy_transfer(pt_src, pt_ctx)
@@ -966,7 +967,8 @@ def detection_markdown(summary: list[dict[str, Any]], study: dict[str, Any], ord
             if t["metric"] == best:
                 lines.append(f"| {t['calibrated_on']} | {t['tested_on']} | {t['sharp']} | {t['blurry']} | "
                              f"{f(t['tpr'])} | {f(t['tnr'])} | {f(t['balanced_accuracy'])} |")
-    lines += ["", "Tables: detection.csv, by_source.csv, by_amount.csv, transfer.csv, policy_transfer.csv, robustness.csv, timing.csv; "
+    lines += ["", "Tables: detection.csv, by_source.csv, by_amount.csv, transfer.csv, policy_transfer.csv, "
+                  "robustness.csv, timing.csv; "
                   "plots: roc_by_source.png, accuracy_vs_amount.png, transfer.png."]
     return "\n".join(lines) + "\n"
 
