@@ -556,6 +556,8 @@ def cmd_bench_slam(args: argparse.Namespace) -> int:
         frames["kitchen"] = args.kitchen_frames
     if args.kitchen_fast_frames is not None:
         frames["kitchen-fast"] = args.kitchen_fast_frames
+    if args.kitchen_defocus_frames is not None:
+        frames["kitchen-defocus"] = args.kitchen_defocus_frames
     if args.demo_frames is not None:
         frames["demo"] = args.demo_frames
     seeds = args.seeds
@@ -563,7 +565,7 @@ def cmd_bench_slam(args: argparse.Namespace) -> int:
     if args.quick:  # a smoke run: one seed, short inputs, three rows, nothing written to reports/
         seeds, rows = 1, rows or ("default", "off", "opencv")
         frames = {"kitchen": frames.get("kitchen", 30), "kitchen-fast": frames.get("kitchen-fast", 12),
-                  "demo": frames.get("demo", 30)}
+                  "kitchen-defocus": frames.get("kitchen-defocus", 30), "demo": frames.get("demo", 30)}
     out_dir = args.out
     report = bench_slam(suites, seeds=seeds, rows=rows, frames=frames, shared_data=args.shared_data, work=args.work,
                         threads=args.threads, out_dir=out_dir, write=not args.quick,
@@ -1106,13 +1108,14 @@ def build_parser() -> argparse.ArgumentParser:
                                        "several seeds, mean ± spread (writes reports/bench/slam-<suite>.json)",
                           description="Suites: kitchen (semi-synthetic: real 7-Scenes frames with bursts of "
                                       "synthesized blur at 10 Hz), kitchen-fast (the same frames at 3.3 Hz with "
-                                      "300 ms bursts: the motion of a camera 9x faster, where blur limits tracking) "
+                                      "300 ms bursts: the motion of a camera 9x faster, where blur limits tracking), "
+                                      "kitchen-defocus (the same frames at 10 Hz with bursts of lens defocus) "
                                       "and demo (synthetic: the embedded scene along the "
                                       "whole fr1_desk path with the Kinect-like sensor). Rows: default, ablations, "
                                       "the sharp-input control, OpenCV's RGB-D odometry. Finished runs in --work are "
                                       "reused, so an interrupted benchmark resumes.")
     _add_common(bsl)
-    bsl.add_argument("--suite", default="all", choices=("all", "kitchen", "kitchen-fast", "demo"),
+    bsl.add_argument("--suite", default="all", choices=("all", "kitchen", "kitchen-fast", "kitchen-defocus", "demo"),
                      help="which suite (default: all)")
     bsl.add_argument("--seeds", type=int, default=3, help="seeds per row (default: 3)")
     bsl.add_argument("--rows", default=None, metavar="A,B,...", help="only these rows (default: every row)")
@@ -1123,6 +1126,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="kitchen: output frames (default: 103, real frames 130-439 at stride 3)")
     bsl.add_argument("--kitchen-fast-frames", type=int, default=None,
                      help="kitchen-fast: output frames (default: 35, real frames 130-436 at stride 9)")
+    bsl.add_argument("--kitchen-defocus-frames", type=int, default=None,
+                     help="kitchen-defocus: output frames (default: 103, real frames 130-439 at stride 3)")
     bsl.add_argument("--demo-frames", type=int, default=None, help="demo: frames (default: the whole path)")
     bsl.add_argument("--work", default="out/bench-slam", metavar="DIR",
                      help="where inputs and runs are kept; finished runs are reused (default: out/bench-slam)")

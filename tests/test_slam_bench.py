@@ -71,6 +71,34 @@ def test_the_fast_kitchen_suite_exposes_whole_output_intervals_at_stride_9():
     assert {"default", "off", "sharp input", "learned deblurrer", "opencv"} <= set(names)
 
 
+def test_the_defocus_suite_defocuses_bursts_and_its_control_is_in_focus():
+    cfg = B.kitchen_synth_config(3, False, None, "kitchen-defocus")
+    assert (cfg.stride, cfg.exposure, cfg.exposure_min) == (3, 0.25, 0.25)  # no motion bursts: defocus bursts only
+    assert cfg.defocus and cfg.defocus_schedule == "bursts" and cfg.schedule == "bursts" and cfg.burst_phase is None
+    assert cfg.focus_m == B.DEFOCUS_FOCUS_M and cfg.noise and cfg.seed == 3
+    sharp = B.kitchen_synth_config(3, True, None, "kitchen-defocus")
+    assert not sharp.defocus and sharp.exposure == cfg.exposure and sharp.noise  # same exposure and noise
+    suite = B.SUITES["kitchen-defocus"]
+    assert suite.ate == "ate_sim3_rmse_m" and suite.default_frames == 103
+    assert {"default", "off", "sharp input", "bpn", "no fallback", "opencv"} == {r.name for r in suite.rows}
+
+
+def test_targets_of_the_defocus_suite_ask_the_bpn_for_half_a_decibel_beyond_the_spread():
+    res = {"default": {s: _result(0.02, 21.0 + 0.05 * s) for s in range(3)},
+           "off": {s: _result(0.02, 20.8 + 0.05 * s) for s in range(3)},
+           "sharp input": {s: _result(0.02, 23.0 + 0.05 * s) for s in range(3)},
+           "bpn": {s: _result(0.02, 21.7 + 0.05 * s, fps=0.6) for s in range(3)}}
+    t = B.targets("kitchen-defocus", B.aggregate(res), res)
+    name = "held-out PSNR bpn >= default (without BPN) + 0.5 dB, beyond the spread"
+    assert t[name]["ok"] and t[name]["ok_paired"]
+    assert t["the suite's blur limits mapping: sharp-input control's held-out PSNR above off's, beyond the spread"][
+        "ok"]
+    assert t["throughput with BPN >= 0.5 frames/s (whole run)"]["ok"]
+    res["bpn"] = {s: _result(0.02, 21.3 + 0.05 * s) for s in range(3)}  # +0.3 dB on every seed: short of 0.5
+    t = B.targets("kitchen-defocus", B.aggregate(res), res)
+    assert not t[name]["ok"] and not t[name]["ok_paired"]
+
+
 def test_unknown_rows_are_refused_before_anything_runs(tmp_path):
     from blurbench.errors import ConfigError
 

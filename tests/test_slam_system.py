@@ -156,6 +156,49 @@ def test_failed_frames_extrapolated_or_tracked(tmp_path, monkeypatch, failed_pos
         assert err < FAILED_TRACKED_POS_BOUND_M, err  # measured 5.9 um
 
 
+@pytest.mark.parametrize("reference", ["last", "sharp"])
+def test_track_reference_skips_a_blurry_keyframe(tmp_path, monkeypatch, reference):
+    """track_reference=sharp: the frame after a deblurred keyframe is tracked against the sharp keyframe before it
+    (and recorded relative to it); last: against the deblurred one. Both track it close to the truth."""
+    import dataclasses
+
+    from blurbench.slam.frontend import PENDING
+
+    seq = open_sequence("demo:160x120", num_frames=5)
+    cfg = _cfg(final_iterations=0, keyframe_max_gap=2, heldout_every=0, track_reference=reference,
+               failed_pose="tracked", deblur_iterations=3)
+    sysm = SlamSystem(seq, cfg, tmp_path / "o", progress=False)
+    real_classify, real_restore = sysm.router.classify, sysm.router.restore
+
+    def classify(rgb):
+        d = real_classify(rgb)
+        if len(sysm.records) == 2:  # the third frame (a keyframe: max gap 2) is blurry and deblurred
+            d = dataclasses.replace(d, frame_class=PENDING, blurry=True)
+        return d
+
+    def restore(rgb, dec, *a, **k):
+        out = real_restore(rgb, dec, *a, **k)
+        return dataclasses.replace(out, frame_class="deblurred") if dec.frame_class == PENDING else out
+
+    monkeypatch.setattr(sysm.router, "classify", classify)
+    monkeypatch.setattr(sysm.router, "restore", restore)
+    sysm.run()
+    recs = sysm.records
+    assert [r.keyframe for r in recs] == [True, False, True, False, True]
+    assert recs[2].frame_class == "deblurred" and recs[3].frame_class == "sharp"
+    assert recs[3].ref_kf == (0 if reference == "sharp" else 1)
+    _, T = sysm.trajectory()
+    err = float(np.linalg.norm(T[3][:3, 3] - seq[3].T_wc[:3, 3]))
+    assert err < DEMO_ATE_BOUND_M, err
+    # with the last keyframe deblurred too: the sharp one two back is the reference while the view overlaps it;
+    # a view that no longer does (20 m behind) falls back to the last keyframe
+    sysm.backend.keyframes[-1].frame_class = "deblurred"
+    near, far = seq[4].T_wc, seq[4].T_wc.copy()
+    far[:3, 3] -= 20.0 * far[:3, 2]
+    assert sysm._tracking_keyframe(sysm.last_frame, near)[0].kf_id == (0 if reference == "sharp" else 2)
+    assert sysm._tracking_keyframe(sysm.last_frame, far)[0].kf_id == 2
+
+
 def test_interrupt_writes_checkpoint_and_resume_finishes(tmp_path, monkeypatch):
     seq = open_sequence("demo:160x120", num_frames=8)
     cfg = _cfg(final_iterations=0, checkpoint_every=1)

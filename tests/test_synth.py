@@ -332,6 +332,24 @@ def test_bursts_phase_from_the_seed_and_exposure_between_bursts():
         SynthConfig(schedule="bursts", burst_every=4, burst_length=5)
 
 
+def test_defocus_bursts_defocus_only_the_burst_frames(tmp_path):
+    """defocus_schedule=bursts: the burst frames are out of focus and the others are not; with exposure_min =
+    exposure no frame gets motion blur of its own beyond the common exposure."""
+    seq = small_demo(6)
+    cfg = SynthConfig(subframes=1, exposure=0.0, schedule="bursts", burst_every=3, burst_length=1, defocus=True,
+                      defocus_schedule="bursts", focal_length_mm=35.0, f_number=1.4, focus_m=0.4)
+    res = synthesize(seq, cfg, tmp_path / "o", progress=False)
+    fr = res.manifest["frames"]
+    assert [r["defocus_radius_mean_px"] > 0.5 for r in fr] == [True, False, False, True, False, False]
+    assert [r["blur_type"] for r in fr] == ["defocus", "none", "none", "defocus", "none", "none"]
+    for r, f in zip(fr, seq):  # in focus and not exposed: the frame itself
+        assert np.array_equal(read_rgb(tmp_path / "o" / r["files"][0]), f.rgb()) == (r["blur_type"] == "none")
+    with pytest.raises(ValueError, match="schedule=bursts"):
+        SynthConfig(defocus=True, defocus_schedule="bursts")
+    with pytest.raises(ValueError, match="defocus_schedule"):
+        SynthConfig(defocus=True, defocus_schedule="sometimes")
+
+
 def test_refuses_to_write_into_input_and_defocus_without_depth(tmp_path):
     seq = small_demo(2)
     synthesize(seq, SynthConfig(subframes=1, exposure=0.0), tmp_path / "o", progress=False)

@@ -19,6 +19,12 @@ Suites (:data:`SUITES`)
     than its blurred input, measured: ``reports/bench/slam-kitchen.json``), so no blur handling can show there; here
     the sharp-input control renders held-out views better on every seed of six and tracks better on five
     (``reports/bench/slam-kitchen-fast.json``); whether that exceeds the spread is the first of its :func:`targets`.
+    ``kitchen-defocus`` — *semi-synthetic*: the ``kitchen`` frames at 10 Hz, every frame exposed for 8 ms, and the
+    lens out of focus in bursts (10 of every 30 input frames, the phase drawn from the seed, as a lens hunting for
+    focus: thin lens 16 mm f/2 focused at :data:`DEFOCUS_FOCUS_M`, per-pixel circles of confusion from the depth,
+    10–15 px across at 640×480 over the scene's 0.8–3 m) and in focus between them; the sharp-input control is the same frames in focus. Defocus is blur that no camera
+    motion explains, so it is the suite where the map's Blur Proposal Network (issue 15) has something to model
+    that the deblurrer's motion kernels cannot.
     ``demo`` — *synthetic*: the embedded scene along the whole fr1_desk path at 10 Hz with mixed blur and the
     Kinect-like sensor model (:mod:`blurbench.synth.sensor`); loops close on it.
 
@@ -90,10 +96,14 @@ KITCHEN_START = 130
 """First 7-Scenes redkitchen frame of the kitchen suite (the ground truth jumps 3.6 cm in one frame at 121–122)."""
 
 
-KITCHEN_STRIDES = {"kitchen": (3, 11), "kitchen-fast": (9, 19)}
+KITCHEN_STRIDES = {"kitchen": (3, 11), "kitchen-fast": (9, 19), "kitchen-defocus": (3, 3)}
 """``(stride, subframes)`` of each 7-Scenes suite: input frames per output frame (a burst frame is exposed for the
 whole output interval, ``stride`` input intervals; the others for 0.25 of an input interval, 8 ms) and the virtual
 sub-frames averaged per exposure."""
+
+
+DEFOCUS_FOCUS_M = 0.3
+"""Focus distance of the ``kitchen-defocus`` suite's out-of-focus bursts (metres; the scene lies at ~1–3 m)."""
 
 
 def kitchen_synth_config(seed: int, sharp: bool, frames: int | None, suite: str = "kitchen"):
@@ -102,6 +112,11 @@ def kitchen_synth_config(seed: int, sharp: bool, frames: int | None, suite: str 
     from ..synth import SynthConfig
 
     stride, subframes = KITCHEN_STRIDES[suite]
+    if suite == "kitchen-defocus":
+        return SynthConfig(subframes=subframes, exposure=0.25, exposure_min=0.25, schedule="bursts", burst_every=30,
+                           burst_length=10, burst_phase=None, defocus=not sharp, defocus_schedule="bursts",
+                           focal_length_mm=16.0, f_number=2.0, focus_m=DEFOCUS_FOCUS_M, stride=stride, noise=True,
+                           seed=seed, start=KITCHEN_START, max_frames=frames, preview=False, workers=2)
     return SynthConfig(subframes=subframes, exposure=0.0 if sharp else float(stride),
                        exposure_min=0.0 if sharp else 0.25, schedule="bursts", burst_every=30, burst_length=10, burst_phase=None, stride=stride, noise=True,
                        seed=seed, start=KITCHEN_START, max_frames=frames, preview=False, workers=2)
@@ -165,12 +180,25 @@ KITCHEN_FAST_ROWS = (
     _ours("rgb-weighted off", "photometric-dominant tracking, --blur-handling off", blur_handling="off",
           **RGB_WEIGHTED),
     _ours("tracked on deblurred", "deblurred frames tracked on RL-TV's output", track_on="deblurred"),
+    _ours("sharp reference", "frames tracked against the most recent sharp keyframe (track_reference sharp)",
+          track_reference="sharp"),
+    _ours("rgb-weighted sharp reference", "photometric-dominant tracking against the most recent sharp keyframe",
+          track_reference="sharp", **RGB_WEIGHTED),
     # the map's blur model (issue 15): the default is the paper's system without the BPN and without exposure
     # trajectory optimisation; these rows add them (the paper's ablation read from the other side)
     _ours("bpn", "the Blur Proposal Network for non-sharp keyframes", **{"mapping.bpn": True}),
     _ours("subframe poses", "exposure start / end poses refined through the map", **{"mapping.subframe_poses": True}),
     _ours("bpn + subframe poses", "both: the paper's full map side", **{"mapping.bpn": True,
                                                                          "mapping.subframe_poses": True}),
+    Row("opencv", "opencv", {}, "blurred", "cv2.Odometry RGB-D, chained frame to frame"),
+)
+KITCHEN_DEFOCUS_ROWS = (
+    _ours("default", "blurbench slam, default configuration"),
+    _ours("off", "--blur-handling off: every frame sharp", blur_handling="off"),
+    _ours("sharp input", "control: the same frames in focus (same noise)", input="sharp"),
+    _ours("bpn", "the Blur Proposal Network for non-sharp keyframes", **{"mapping.bpn": True}),
+    _ours("no fallback", "failed keyframes mapped through one render instead of their blur model",
+          **{"mapping.fallback": False}),
     Row("opencv", "opencv", {}, "blurred", "cv2.Odometry RGB-D, chained frame to frame"),
 )
 SUITES: dict[str, Suite] = {
@@ -185,6 +213,11 @@ SUITES: dict[str, Suite] = {
                           "output interval; 10 of every 30 input frames), Poisson-Gaussian noise, depth integrated "
                           "over the exposure; ATE after Sim(3) alignment", KITCHEN_FAST_ROWS, 35,
                           ate="ate_sim3_rmse_m"),
+    "kitchen-defocus": Suite("kitchen-defocus", "semi-synthetic",
+                             "7-Scenes redkitchen, real frames 130-439 at 10 Hz (stride 3), 8 ms exposures, the lens "
+                             f"out of focus (16 mm f/2 focused at {DEFOCUS_FOCUS_M} m) in bursts of 10 of every 30 "
+                             "input frames, Poisson-Gaussian noise; ATE after Sim(3) alignment", KITCHEN_DEFOCUS_ROWS,
+                             103, ate="ate_sim3_rmse_m"),
     "demo": Suite("demo", "synthetic",
                   "the embedded scene, whole fr1_desk path at 10 Hz, mixed blur (exposure uniform in [0, 33 ms]), "
                   "Kinect-like sensor model", DEMO_ROWS, None),
@@ -412,6 +445,17 @@ def targets(suite: str, agg: dict[str, dict[str, Any]], results) -> dict[str, An
         f = fig("default", "fps")
         checks["throughput >= 0.5 frames/s (whole run)"] = None if f is None else {"mean": f["mean"],
                                                                                    "ok": f["mean"] >= 0.5}
+    if suite == "kitchen-defocus":
+        check("the suite's blur limits mapping: sharp-input control's held-out PSNR above off's, beyond the spread",
+              "sharp input", "off", "heldout_psnr_db", "higher")
+        c = cmp("bpn", "default", "heldout_psnr_db")  # issue 15: the full map side vs without the BPN
+        checks["held-out PSNR bpn >= default (without BPN) + 0.5 dB, beyond the spread"] = None if c is None else {
+            **c, "ok": bool(c["difference"] >= 0.5 and c["beyond_spread"]),
+            **({"ok_paired": bool(c["paired_mean"] >= 0.5 and c["paired_beyond_spread"])}
+               if "paired_beyond_spread" in c else {})}
+        f = fig("bpn", "fps")
+        checks["throughput with BPN >= 0.5 frames/s (whole run)"] = None if f is None else {
+            "mean": f["mean"], "ok": f["mean"] >= 0.5}
     if suite == "demo":
         check("ATE gap default vs off beyond the spread", "default", "off", ate, "lower")
         lp = fig("default", "loops")

@@ -23,6 +23,7 @@ from ..errors import ConfigError
 BLUR_HANDLING = ("detector", "off", "all")
 DEBLURRED_TARGETS = ("deblurred", "blur_model")
 TRACK_ON = ("observed", "deblurred")
+TRACK_REFERENCES = ("last", "sharp")
 FAILED_POSES = ("tracked", "predicted")
 SLAM_MODES = ("sequential", "parallel")
 """How the front end and the map back end share the run (:mod:`blurbench.slam.backend`)."""
@@ -682,6 +683,17 @@ class SlamConfig:
                                    "rendering held-out views 0.6-1.8 dB worse: reports/bench/slam-kitchen-fast-s3.json) "
                                    "or deblurred (the deblurrer's output, as in the paper; mapping uses it either way)",
                            choices=TRACK_ON)
+    track_reference: str = _f("last", "the keyframe a frame is tracked against: last (the last keyframe) or sharp "
+                                      "(the most recent keyframe classed sharp among the last "
+                                      "track_reference_keyframes, while the frame's predicted view overlaps it by "
+                                      "track_reference_min_overlap; else the last keyframe): a blurry keyframe is a "
+                                      "biased photometric reference, for sharp frames and for the re-blurred "
+                                      "reference of blur-aware tracking alike", choices=TRACK_REFERENCES)
+    track_reference_keyframes: int = _f(3, "track_reference=sharp: how many of the most recent keyframes may be "
+                                           "the reference (1: the last one only)")
+    track_reference_min_overlap: float = _f(0.5, "track_reference=sharp: an older sharp keyframe is the reference "
+                                                 "only while at least this fraction of the frame's valid pixels, "
+                                                 "at its predicted pose, re-project into it (0..1)")
     blur_aware_tracking: bool = _f(True, "blurry frames: after the plain alignment, re-blur the keyframe with the "
                                          "camera motion of each exposure in exposure_candidates and align to it; the "
                                          "best fit is the frame's exposure estimate (for the deblurring kernel and "
@@ -785,6 +797,13 @@ class SlamConfig:
             raise ConfigError(f"deblurred_target must be deblurred or blur_model, got {self.deblurred_target!r}")
         if self.track_on not in TRACK_ON:
             raise ConfigError(f"track_on must be deblurred or observed, got {self.track_on!r}")
+        if self.track_reference not in TRACK_REFERENCES:
+            raise ConfigError(f"track_reference must be last or sharp, got {self.track_reference!r}")
+        if self.track_reference_keyframes < 1:
+            raise ConfigError(f"track_reference_keyframes must be >= 1, got {self.track_reference_keyframes}")
+        if not 0 <= self.track_reference_min_overlap <= 1:
+            raise ConfigError("track_reference_min_overlap must lie in [0, 1], got "
+                              f"{self.track_reference_min_overlap}")
         if self.mode not in SLAM_MODES:
             raise ConfigError(f"mode must be sequential or parallel, got {self.mode!r}")
         if self.parallel_threads is not None and self.parallel_threads < 1:

@@ -168,6 +168,8 @@ class SlamSystem:
         else:
             self.tracker = Tracker(cfg, self.K, self.device, self.backend.render, lambda: len(self.backend.gmap))
         self.policy = KeyframePolicy(cfg, self.K)
+        self._track_ref = None
+        """(keyframe, its frame) the current frame was tracked against (:meth:`_track`)."""
         self.outputs = RunOutputs(self.out, cfg, seq, idx, self.loader, self.device)
         self.records: list[FrameRecord] = []
         self.next = 0
@@ -218,6 +220,32 @@ class SlamSystem:
         kf = w.keyframe(w.num_keyframes - 1)
         return kf, w.kf_frames[kf.kf_id]
 
+    def _keyframe(self, kf_id: int):
+        """Keyframe ``kf_id`` and its frame, as the front end sees them."""
+        if self.worker is None:
+            kf = self.backend.keyframes[kf_id]
+            return kf, self.backend.kf_frames[kf.kf_id]
+        kf = self.worker.keyframe(kf_id)
+        return kf, self.worker.kf_frames[kf.kf_id]
+
+    def _tracking_keyframe(self, fr, T_wc_guess: np.ndarray):
+        """The keyframe (and its frame) frame ``fr`` is tracked against, its pose guessed at ``T_wc_guess``
+        (``track_reference``): the last keyframe, or with ``sharp`` the most recent keyframe classed sharp among
+        the last ``track_reference_keyframes`` that the frame's view still overlaps by
+        ``track_reference_min_overlap`` (:meth:`KeyframePolicy.overlap`); the last keyframe when none qualifies."""
+        kf, kfr = self._last_keyframe()
+        c = self.cfg
+        if c.track_reference == "last" or kf.frame_class == "sharp":
+            return kf, kfr
+        n = self.num_keyframes
+        for j in range(n - 2, max(-1, n - 1 - c.track_reference_keyframes), -1):
+            kj, kjr = self._keyframe(j)
+            if kj.frame_class != "sharp":
+                continue
+            if self.policy.overlap(fr, invert_T(kj.T_wc) @ T_wc_guess) >= c.track_reference_min_overlap:
+                return kj, kjr
+        return kf, kfr
+
     @property
     def num_keyframes(self) -> int:
         """Keyframes made so far (parallel mode: mapped or still queued)."""
@@ -239,6 +267,7 @@ class SlamSystem:
         stage: dict[str, float] = {}
         frame = self.seq[self.indices[k]]
         fr = self.last_frame = self.loader.load(frame, self.indices[k])
+        self._track_ref = None
         if self.worker is not None:
             self.worker.check()
             self.worker.begin_frame()  # one snapshot of the back end for the whole frame
@@ -264,7 +293,7 @@ class SlamSystem:
             if dec.frame_class == PENDING:
                 fraction = self.prior.exposure_fraction
                 if self.cfg.blur_aware_tracking and track_ok:
-                    kf, kfr = self._last_keyframe()
+                    kf, kfr = self._track_ref
                     T_wc, res, fraction = self.tracker.track_blur_aware(
                         cur, T_wc, res, T_prev, dt, kf, kfr, self.prior.frame_period_s)
         stage["track"] = time.perf_counter() - ts
@@ -291,6 +320,9 @@ class SlamSystem:
             inp = keyframe_input(dec, invert_T(ex.T_c_start_c_mid), invert_T(ex.T_c_end_c_mid))
             kf = self._add_keyframe(fr, T_wc, inp, None if res is None else res.information, T_kf_cur)
             ref, T_rel = kf.kf_id, np.eye(4)
+        elif tracked and self._track_ref is not None:  # relative to the keyframe it was tracked against
+            ref = self._track_ref[0].kf_id
+            T_rel = T_kf_cur if ref == last_kf.kf_id else invert_T(self._track_ref[0].T_wc) @ T_wc
         else:
             ref, T_rel = last_kf.kf_id, T_kf_cur
         stage["keyframe"] = time.perf_counter() - ts
@@ -317,11 +349,13 @@ class SlamSystem:
             T_kf_frame=np.eye(4), time_s=time.perf_counter() - t0, stage_s={"total": time.perf_counter() - t0})
 
     def _track(self, fr, image: np.ndarray, T_pred: np.ndarray, two_stage: bool = True):
-        """:meth:`Tracker.track <blurbench.slam.tracker.Tracker.track>` against the last keyframe."""
-        kf, kfr = self._last_keyframe()
+        """:meth:`Tracker.track <blurbench.slam.tracker.Tracker.track>` against the tracking reference
+        (:meth:`_tracking_keyframe`; kept in ``_track_ref`` for blur-aware tracking and the frame's record)."""
+        kf, kfr = self._track_ref = self._tracking_keyframe(fr, T_pred)
 
-        def last() -> tuple[np.ndarray, bool]:
-            return self.pose_of(self.records[-1]), self.records[-1].keyframe
+        def last() -> tuple[np.ndarray, bool]:  # the previous frame's pose; is it the reference keyframe?
+            rec = self.records[-1]
+            return self.pose_of(rec), rec.keyframe and rec.ref_kf == kf.kf_id
 
         return self.tracker.track(fr, image, T_pred, kf, kfr, len(self.records), last, two_stage)
 

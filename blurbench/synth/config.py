@@ -37,6 +37,9 @@ class SynthConfig:
     burst_phase: int | None = _f(0, "schedule=bursts: the first burst starts at this input frame (modulo "
                                     "burst_every); unset: drawn from the seed, so seeds place the bursts differently")
     defocus: bool = _f(False, "add thin-lens defocus from per-pixel depth (applied to every sub-frame)")
+    defocus_schedule: str = _f("all", "defocus: which frames are out of focus: all, or bursts (the frames of "
+                                      "schedule=bursts' bursts, as a lens hunting for focus; the others are in "
+                                      "focus; set exposure_min = exposure for defocus bursts without motion ones)")
     focal_length_mm: float = _f(16.0, "defocus: lens focal length in millimetres")
     f_number: float = _f(1.4, "defocus: f-number N (aperture diameter = focal length / N)")
     focus_m: float = _f(1.0, "defocus: focus distance in metres")
@@ -96,6 +99,10 @@ class SynthConfig:
             raise ValueError("exposure must be ≥ 0")
         if self.schedule not in ("constant", "random", "bursts"):
             raise ValueError(f"schedule must be constant, random or bursts, not {self.schedule!r}")
+        if self.defocus_schedule not in ("all", "bursts"):
+            raise ValueError(f"defocus_schedule must be all or bursts, not {self.defocus_schedule!r}")
+        if self.defocus_schedule == "bursts" and self.schedule != "bursts":
+            raise ValueError("defocus_schedule=bursts needs schedule=bursts (its bursts are the defocused frames)")
         if not 0 <= self.exposure_min <= max(self.exposure, 0):
             raise ValueError("exposure_min must lie in [0, exposure]")
         if self.burst_every < 1 or not 0 <= self.burst_length <= self.burst_every:

@@ -102,7 +102,13 @@ def exposure_fraction(cfg: SynthConfig, i: int, rng: np.random.Generator) -> flo
     if cfg.schedule == "random":
         return float(rng.uniform(cfg.exposure_min, cfg.exposure))
     # bursts: burst_length frames exposed for `exposure` every burst_every frames, `exposure_min` between them
-    return cfg.exposure if ((i - burst_phase(cfg)) % cfg.burst_every) < cfg.burst_length else cfg.exposure_min
+    return cfg.exposure if in_burst(cfg, i) else cfg.exposure_min
+
+
+def in_burst(cfg: SynthConfig, i: int) -> bool:
+    """Input frame ``i`` lies in a burst of ``schedule=bursts``: ``burst_length`` frames every ``burst_every``,
+    from :func:`burst_phase`."""
+    return ((i - burst_phase(cfg)) % cfg.burst_every) < cfg.burst_length
 
 
 def burst_phase(cfg: SynthConfig) -> int:
@@ -514,7 +520,8 @@ def _synthesize_frame(seq, ctx: _Context, cfg: SynthConfig, i: int, out: Path
         E = frac * dt
     else:  # seconds; a schedule scales them by its per-frame fraction relative to --exposure
         E = cfg.exposure_s * (1.0 if cfg.schedule == "constant" else (frac / cfg.exposure if cfg.exposure > 0 else 0.0))
-    use_defocus = lens is not None and (blur_type in ("defocus", "mixed") if cfg.pairs else cfg.defocus)
+    use_defocus = lens is not None and (blur_type in ("defocus", "mixed") if cfg.pairs else
+                                        cfg.defocus and (cfg.defocus_schedule == "all" or in_burst(cfg, i)))
     if cfg.pairs and blur_type == "defocus":
         E = 0.0
     if not cfg.pairs:
