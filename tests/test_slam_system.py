@@ -156,17 +156,18 @@ def test_failed_frames_extrapolated_or_tracked(tmp_path, monkeypatch, failed_pos
         assert err < FAILED_TRACKED_POS_BOUND_M, err  # measured 5.9 um
 
 
-@pytest.mark.parametrize("reference", ["last", "sharp"])
-def test_track_reference_skips_a_blurry_keyframe(tmp_path, monkeypatch, reference):
+@pytest.mark.parametrize("reference,mode", [("last", "sequential"), ("sharp", "sequential"), ("sharp", "parallel")])
+def test_track_reference_skips_a_blurry_keyframe(tmp_path, monkeypatch, reference, mode):
     """track_reference=sharp: the frame after a deblurred keyframe is tracked against the sharp keyframe before it
-    (and recorded relative to it); last: against the deblurred one. Both track it close to the truth."""
+    (and recorded relative to it); last: against the deblurred one. Both track it close to the truth, in either
+    mode (parallel: through the front end's snapshots of the back end)."""
     import dataclasses
 
     from blurbench.slam.frontend import PENDING
 
     seq = open_sequence("demo:160x120", num_frames=5)
     cfg = _cfg(final_iterations=0, keyframe_max_gap=2, heldout_every=0, track_reference=reference,
-               failed_pose="tracked", deblur_iterations=3)
+               failed_pose="tracked", deblur_iterations=3, mode=mode)
     sysm = SlamSystem(seq, cfg, tmp_path / "o", progress=False)
     real_classify, real_restore = sysm.router.classify, sysm.router.restore
 
@@ -190,6 +191,8 @@ def test_track_reference_skips_a_blurry_keyframe(tmp_path, monkeypatch, referenc
     _, T = sysm.trajectory()
     err = float(np.linalg.norm(T[3][:3, 3] - seq[3].T_wc[:3, 3]))
     assert err < DEMO_ATE_BOUND_M, err
+    if mode == "parallel":
+        return
     # with the last keyframe deblurred too: the sharp one two back is the reference while the view overlaps it;
     # a view that no longer does (20 m behind) falls back to the last keyframe
     sysm.backend.keyframes[-1].frame_class = "deblurred"
