@@ -163,6 +163,8 @@ DEMO_ROWS = (
     _ours("off", "--blur-handling off", blur_handling="off"),
     _ours("sharp input", "control: the same path without motion blur (same sensor)", input="sharp"),
     _ours("rgb-weighted", "photometric-dominant tracking (depth weight 0.05)", **RGB_WEIGHTED),
+    _ours("blur model for deblurred keyframes", "deblurred keyframes mapped through virtual sub-frames against the "
+          "observation instead of the deblurred image", deblurred_target="blur_model"),
     Row("opencv", "opencv", {}, "blurred", "cv2.Odometry RGB-D, chained frame to frame"),
 )
 LEARNED = {"frontend.deblurrer": "learned"}
