@@ -202,3 +202,15 @@ def test_a_new_default_detector_reruns_the_rows_that_use_it_and_only_those(monke
     after = {k: B._run_key(r, tmp_path, {"width": 320}, 0) for k, r in rows.items()}
     assert before["default"] != after["default"]
     assert all(before[k] == after[k] for k in ("off", "own", "cv"))
+
+
+def test_the_terminal_table_fits_long_row_names():
+    res = {"default": {s: _result(0.02, 21.0) for s in range(3)},
+           "rgb-weighted sharp reference": {s: _result(0.03, 20.0) for s in range(3)}}
+    agg = B.aggregate(res)
+    payload = {"suite": "kitchen-fast", "data_kind": "semi-synthetic", "seeds": 3, "description": "d",
+               "ate": "ate_sim3_rmse_m", "targets": {},
+               "rows": [{"name": n, **agg[n]} for n in res]}
+    lines = B.format_table(payload).splitlines()[1:4]
+    assert len({ln.find("±") for ln in lines[1:]}) == 1 and "2.000 ± 0.000" in lines[1]  # one column for both
+    assert lines[2].startswith("rgb-weighted sharp reference  ")

@@ -634,11 +634,12 @@ def format_table(payload: dict[str, Any]) -> str:
 
     ate = payload.get("ate", "ate_rmse_m")
     head = "ATE Sim3 (cm)" if ate == "ate_sim3_rmse_m" else "ATE (cm)"
+    w = max([24] + [len(r["name"]) + 2 for r in payload["rows"]])  # the name column fits the longest row name
     lines = [f"{payload['suite']} ({payload['data_kind']}, {payload['seeds']} seeds): {payload['description']}",
-             f"{'row':<24}{head:>18}{'held-out PSNR':>18}{'raw PSNR':>16}{'ST-LPIPS':>16}{'frames/s':>14}  classes"]
+             f"{'row':<{w}}{head:>18}{'held-out PSNR':>18}{'raw PSNR':>16}{'ST-LPIPS':>16}{'frames/s':>14}  classes"]
     for r in payload["rows"]:
         cl = ", ".join(f"{k} {v}" for k, v in sorted((r.get("classes") or {}).items()))
-        lines.append(f"{r['name']:<24}{ms(r.get(ate), 100, 3):>18}{ms(r.get('heldout_psnr_db')):>18}"
+        lines.append(f"{r['name']:<{w}}{ms(r.get(ate), 100, 3):>18}{ms(r.get('heldout_psnr_db')):>18}"
                      f"{ms(r.get('heldout_psnr_raw_db')):>16}{ms(r.get('heldout_st_lpips'), 1.0, 4):>16}"
                      f"{ms(r.get('fps')):>14}  {cl}")
     for name, c in payload["targets"].items():
