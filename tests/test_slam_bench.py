@@ -80,7 +80,8 @@ def test_the_defocus_suite_defocuses_bursts_and_its_control_is_in_focus():
     assert not sharp.defocus and sharp.exposure == cfg.exposure and sharp.noise  # same exposure and noise
     suite = B.SUITES["kitchen-defocus"]
     assert suite.ate == "ate_sim3_rmse_m" and suite.default_frames == 103
-    assert {"default", "off", "sharp input", "bpn", "no fallback", "opencv"} == {r.name for r in suite.rows}
+    assert {"default", "off", "sharp input", "bpn", "no fallback", "bpn on the observation",
+            "blur model for deblurred keyframes", "opencv"} == {r.name for r in suite.rows}
 
 
 def test_targets_of_the_defocus_suite_ask_the_bpn_for_half_a_decibel_beyond_the_spread():

@@ -201,6 +201,11 @@ KITCHEN_DEFOCUS_ROWS = (
     _ours("bpn", "the Blur Proposal Network for non-sharp keyframes", **{"mapping.bpn": True}),
     _ours("no fallback", "failed keyframes mapped through one render instead of their blur model",
           **{"mapping.fallback": False}),
+    _ours("bpn on the observation", "the BPN for non-sharp keyframes, fitted to the observed (defocused) frame "
+          "through its virtual sub-frames instead of to the deblurred image", deblurred_target="blur_model",
+          **{"mapping.bpn": True}),
+    _ours("blur model for deblurred keyframes", "deblurred keyframes mapped through virtual sub-frames against the "
+          "observation instead of the deblurred image (the row above without the BPN)", deblurred_target="blur_model"),
     Row("opencv", "opencv", {}, "blurred", "cv2.Odometry RGB-D, chained frame to frame"),
 )
 SUITES: dict[str, Suite] = {
