@@ -455,11 +455,16 @@ def targets(suite: str, agg: dict[str, dict[str, Any]], results) -> dict[str, An
     if suite == "kitchen-defocus":
         check("the suite's blur limits mapping: sharp-input control's held-out PSNR above off's, beyond the spread",
               "sharp input", "off", "heldout_psnr_db", "higher")
-        c = cmp("bpn", "default", "heldout_psnr_db")  # issue 15: the full map side vs without the BPN
-        checks["held-out PSNR bpn >= default (without BPN) + 0.5 dB, beyond the spread"] = None if c is None else {
-            **c, "ok": bool(c["difference"] >= 0.5 and c["beyond_spread"]),
-            **({"ok_paired": bool(c["paired_mean"] >= 0.5 and c["paired_beyond_spread"])}
-               if "paired_beyond_spread" in c else {})}
+        # issue 15: the full map side vs without the BPN, with either target of the non-sharp keyframes
+        for with_bpn, without, name in (
+                ("bpn", "default", "held-out PSNR bpn >= default (without BPN) + 0.5 dB, beyond the spread"),
+                ("bpn on the observation", "blur model for deblurred keyframes",
+                 "held-out PSNR bpn on the observation >= the same without BPN + 0.5 dB, beyond the spread")):
+            c = cmp(with_bpn, without, "heldout_psnr_db")
+            checks[name] = None if c is None else {
+                **c, "ok": bool(c["difference"] >= 0.5 and c["beyond_spread"]),
+                **({"ok_paired": bool(c["paired_mean"] >= 0.5 and c["paired_beyond_spread"])}
+                   if "paired_beyond_spread" in c else {})}
         f = fig("bpn", "fps")
         checks["throughput with BPN >= 0.5 frames/s (whole run)"] = None if f is None else {
             "mean": f["mean"], "ok": f["mean"] >= 0.5}
