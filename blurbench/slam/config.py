@@ -688,7 +688,10 @@ class SlamConfig:
                                       "track_reference_keyframes, while the frame's predicted view overlaps it by "
                                       "track_reference_min_overlap; else the last keyframe): a blurry keyframe is a "
                                       "biased photometric reference, for sharp frames and for the re-blurred "
-                                      "reference of blur-aware tracking alike", choices=TRACK_REFERENCES)
+                                      "reference of blur-aware tracking alike. last is the default: on bench "
+                                      "slam's kitchen-fast suite (6 seeds) sharp changed the ATE by +0.04 +- "
+                                      "0.24 cm and held-out PSNR by +0.53 +- 0.60 dB, inside the paired spread "
+                                      "(reports/bench/slam-kitchen-fast.json)", choices=TRACK_REFERENCES)
     track_reference_keyframes: int = _f(3, "track_reference=sharp: how many of the most recent keyframes may be "
                                            "the reference (1: the last one only)")
     track_reference_min_overlap: float = _f(0.5, "track_reference=sharp: an older sharp keyframe is the reference "
