@@ -22,9 +22,9 @@ Suites (:data:`SUITES`)
     ``kitchen-defocus`` — *semi-synthetic*: the ``kitchen`` frames at 10 Hz, every frame exposed for 8 ms, and the
     lens out of focus in bursts (10 of every 30 input frames, the phase drawn from the seed, as a lens hunting for
     focus: thin lens 16 mm f/2 focused at :data:`DEFOCUS_FOCUS_M`, per-pixel circles of confusion from the depth,
-    10–15 px across at 640×480 over the scene's 0.8–3 m) and in focus between them; the sharp-input control is the same frames in focus. Defocus is blur that no camera
-    motion explains, so it is the suite where the map's Blur Proposal Network (issue 15) has something to model
-    that the deblurrer's motion kernels cannot.
+    10–15 px across at 640×480 over the scene's 0.8–3 m) and in focus between them; the sharp-input control is the
+    same frames in focus. Defocus is blur that no camera motion explains, so it is the suite where the map's Blur
+    Proposal Network (issue 15) has something to model that the deblurrer's motion kernels cannot.
     ``demo`` — *synthetic*: the embedded scene along the whole fr1_desk path at 10 Hz with mixed blur and the
     Kinect-like sensor model (:mod:`blurbench.synth.sensor`); loops close on it.
 
@@ -97,9 +97,10 @@ KITCHEN_START = 130
 
 
 KITCHEN_STRIDES = {"kitchen": (3, 11), "kitchen-fast": (9, 19), "kitchen-defocus": (3, 3)}
-"""``(stride, subframes)`` of each 7-Scenes suite: input frames per output frame (a burst frame is exposed for the
-whole output interval, ``stride`` input intervals; the others for 0.25 of an input interval, 8 ms) and the virtual
-sub-frames averaged per exposure."""
+"""``(stride, subframes)`` of each 7-Scenes suite: input frames per output frame (``kitchen``, ``kitchen-fast``: a
+burst frame is exposed for the whole output interval, ``stride`` input intervals, the others for 0.25 of an input
+interval, 8 ms; ``kitchen-defocus``: every frame for 8 ms, burst frames out of focus) and the virtual sub-frames
+averaged per exposure."""
 
 
 DEFOCUS_FOCUS_M = 0.3
@@ -107,8 +108,8 @@ DEFOCUS_FOCUS_M = 0.3
 
 
 def kitchen_synth_config(seed: int, sharp: bool, frames: int | None, suite: str = "kitchen"):
-    """The synthesis of a 7-Scenes suite (``kitchen`` or ``kitchen-fast``, module docstring); ``sharp``: the
-    control, no exposure (the same noise)."""
+    """The synthesis of a 7-Scenes suite (``kitchen``, ``kitchen-fast`` or ``kitchen-defocus``, module docstring);
+    ``sharp``: the control, the same noise with no exposure (``kitchen-defocus``: the same exposure, in focus)."""
     from ..synth import SynthConfig
 
     stride, subframes = KITCHEN_STRIDES[suite]
@@ -418,19 +419,25 @@ def targets(suite: str, agg: dict[str, dict[str, Any]], results) -> dict[str, An
 
     checks: dict[str, Any] = {}
 
-    def check(name: str, a: str, b: str, f: str, better: str, max_ratio: float | None = None) -> None:
+    def check(name: str, a: str, b: str, f: str, better: str, max_ratio: float | None = None,
+              min_gain: float = 0.0) -> None:
         """A beyond-the-spread target: ``a`` better than ``b`` on ``f`` (``better`` = the sign of a − b that is
-        better: ``lower`` / ``higher``), optionally with a ratio of the means; ``ok`` on the unpaired criterion
-        (the means differ by more than the sum of the spreads), ``ok_paired`` on the paired one."""
+        better: ``lower`` / ``higher``), optionally with a ratio of the means and by at least ``min_gain`` (the
+        mean difference, or for ``ok_paired`` the mean per-seed difference, in the better direction); ``ok`` on the
+        unpaired criterion (the means differ by more than the sum of the spreads), ``ok_paired`` on the paired one."""
         c = cmp(a, b, f)
         if c is None:
             checks[name] = None
             return
         sign = -1.0 if better == "lower" else 1.0
+
+        def gains(d: float) -> bool:
+            return sign * d > 0 and sign * d >= min_gain
+
         ratio_ok = max_ratio is None or (c["ratio"] is not None and c["ratio"] <= max_ratio)
-        out = {**c, "ok": bool(sign * c["difference"] > 0 and ratio_ok and c["beyond_spread"])}
+        out = {**c, "ok": bool(gains(c["difference"]) and ratio_ok and c["beyond_spread"])}
         if "paired_beyond_spread" in c:
-            out["ok_paired"] = bool(sign * c["paired_mean"] > 0 and ratio_ok and c["paired_beyond_spread"])
+            out["ok_paired"] = bool(gains(c["paired_mean"]) and ratio_ok and c["paired_beyond_spread"])
         checks[name] = out
 
     if suite == "kitchen-fast":
@@ -456,15 +463,11 @@ def targets(suite: str, agg: dict[str, dict[str, Any]], results) -> dict[str, An
         check("the suite's blur limits mapping: sharp-input control's held-out PSNR above off's, beyond the spread",
               "sharp input", "off", "heldout_psnr_db", "higher")
         # issue 15: the full map side vs without the BPN, with either target of the non-sharp keyframes
-        for with_bpn, without, name in (
-                ("bpn", "default", "held-out PSNR bpn >= default (without BPN) + 0.5 dB, beyond the spread"),
-                ("bpn on the observation", "blur model for deblurred keyframes",
-                 "held-out PSNR bpn on the observation >= the same without BPN + 0.5 dB, beyond the spread")):
-            c = cmp(with_bpn, without, "heldout_psnr_db")
-            checks[name] = None if c is None else {
-                **c, "ok": bool(c["difference"] >= 0.5 and c["beyond_spread"]),
-                **({"ok_paired": bool(c["paired_mean"] >= 0.5 and c["paired_beyond_spread"])}
-                   if "paired_beyond_spread" in c else {})}
+        check("held-out PSNR bpn >= default (without BPN) + 0.5 dB, beyond the spread", "bpn", "default",
+              "heldout_psnr_db", "higher", min_gain=0.5)
+        check("held-out PSNR bpn on the observation >= the same without BPN + 0.5 dB, beyond the spread",
+              "bpn on the observation", "blur model for deblurred keyframes", "heldout_psnr_db", "higher",
+              min_gain=0.5)
         f = fig("bpn", "fps")
         checks["throughput with BPN >= 0.5 frames/s (whole run)"] = None if f is None else {
             "mean": f["mean"], "ok": f["mean"] >= 0.5}

@@ -168,8 +168,6 @@ class SlamSystem:
         else:
             self.tracker = Tracker(cfg, self.K, self.device, self.backend.render, lambda: len(self.backend.gmap))
         self.policy = KeyframePolicy(cfg, self.K)
-        self._track_ref = None
-        """(keyframe, its frame) the current frame was tracked against (:meth:`_track`)."""
         self.outputs = RunOutputs(self.out, cfg, seq, idx, self.loader, self.device)
         self.records: list[FrameRecord] = []
         self.next = 0
@@ -212,13 +210,8 @@ class SlamSystem:
         return self.backend.pose_of(rec) if self.worker is None else self.worker.pose_of(rec)
 
     def _last_keyframe(self):
-        """The last keyframe and its frame, as the front end tracks against them."""
-        if self.worker is None:
-            kf = self.backend.keyframes[-1]
-            return kf, self.backend.kf_frames[kf.kf_id]
-        w = self.worker
-        kf = w.keyframe(w.num_keyframes - 1)
-        return kf, w.kf_frames[kf.kf_id]
+        """The last keyframe and its frame, as the front end sees them."""
+        return self._keyframe(self.num_keyframes - 1)
 
     def _keyframe(self, kf_id: int):
         """Keyframe ``kf_id`` and its frame, as the front end sees them."""
@@ -267,7 +260,6 @@ class SlamSystem:
         stage: dict[str, float] = {}
         frame = self.seq[self.indices[k]]
         fr = self.last_frame = self.loader.load(frame, self.indices[k])
-        self._track_ref = None
         if self.worker is not None:
             self.worker.check()
             self.worker.begin_frame()  # one snapshot of the back end for the whole frame
@@ -282,18 +274,18 @@ class SlamSystem:
         dec = self.router.classify(fr.rgb)
         stage["route"] = time.perf_counter() - ts
         # 3. track
-        track_ok, tracked, res = False, False, None
+        track_ok, tracked, res, track_ref = False, False, None, None
         ts = time.perf_counter()
         fraction = None
         if dec.frame_class == "failed":  # the metric is undefined on the frame (a constant image): not tracked
             T_wc = T_pred
         else:
-            T_wc, res, track_ok, cur = self._track(fr, fr.rgb, T_pred)
+            T_wc, res, track_ok, cur, track_ref = self._track(fr, fr.rgb, T_pred)
             tracked = True
             if dec.frame_class == PENDING:
                 fraction = self.prior.exposure_fraction
                 if self.cfg.blur_aware_tracking and track_ok:
-                    kf, kfr = self._track_ref
+                    kf, kfr = track_ref
                     T_wc, res, fraction = self.tracker.track_blur_aware(
                         cur, T_wc, res, T_prev, dt, kf, kfr, self.prior.frame_period_s)
         stage["track"] = time.perf_counter() - ts
@@ -307,7 +299,7 @@ class SlamSystem:
                 T_wc, res, tracked, track_ok = T_pred, None, False, False
             elif dec.frame_class == "deblurred" and self.cfg.track_on == "deblurred" and dec.deblurred is not None:
                 ts = time.perf_counter()
-                T_wc, res, track_ok, _ = self._track(fr, dec.deblurred, T_wc, two_stage=False)
+                T_wc, res, track_ok, _, track_ref = self._track(fr, dec.deblurred, T_wc, two_stage=False)
                 stage["track"] += time.perf_counter() - ts
         self.sw.add("track", stage["track"])
         self.sw.add("route", stage["route"])
@@ -320,9 +312,8 @@ class SlamSystem:
             inp = keyframe_input(dec, invert_T(ex.T_c_start_c_mid), invert_T(ex.T_c_end_c_mid))
             kf = self._add_keyframe(fr, T_wc, inp, None if res is None else res.information, T_kf_cur)
             ref, T_rel = kf.kf_id, np.eye(4)
-        elif tracked and self._track_ref is not None:  # relative to the keyframe it was tracked against
-            ref = self._track_ref[0].kf_id
-            T_rel = T_kf_cur if ref == last_kf.kf_id else invert_T(self._track_ref[0].T_wc) @ T_wc
+        elif tracked:  # relative to the keyframe it was tracked against
+            ref, T_rel = track_ref[0].kf_id, invert_T(track_ref[0].T_wc) @ T_wc
         else:
             ref, T_rel = last_kf.kf_id, T_kf_cur
         stage["keyframe"] = time.perf_counter() - ts
@@ -350,14 +341,15 @@ class SlamSystem:
 
     def _track(self, fr, image: np.ndarray, T_pred: np.ndarray, two_stage: bool = True):
         """:meth:`Tracker.track <blurbench.slam.tracker.Tracker.track>` against the tracking reference
-        (:meth:`_tracking_keyframe`; kept in ``_track_ref`` for blur-aware tracking and the frame's record)."""
-        kf, kfr = self._track_ref = self._tracking_keyframe(fr, T_pred)
+        (:meth:`_tracking_keyframe`): ``(T_wc, result, ok, pyramid, (keyframe, its frame))``, the reference for
+        blur-aware tracking and the frame's record."""
+        kf, kfr = ref = self._tracking_keyframe(fr, T_pred)
 
         def last() -> tuple[np.ndarray, bool]:  # the previous frame's pose; is it the reference keyframe?
             rec = self.records[-1]
             return self.pose_of(rec), rec.keyframe and rec.ref_kf == kf.kf_id
 
-        return self.tracker.track(fr, image, T_pred, kf, kfr, len(self.records), last, two_stage)
+        return (*self.tracker.track(fr, image, T_pred, kf, kfr, len(self.records), last, two_stage), ref)
 
     def _add_keyframe(self, fr, T_wc: np.ndarray, inp, info, T_prev_kf_kf: np.ndarray):
         """A new keyframe at ``T_wc`` (``T_prev_kf_kf``: relative to the last keyframe; the first: its world pose):
