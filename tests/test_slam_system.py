@@ -202,6 +202,45 @@ def test_track_reference_skips_a_blurry_keyframe(tmp_path, monkeypatch, referenc
     assert sysm._tracking_keyframe(sysm.last_frame, far)[0].kf_id == 2
 
 
+@pytest.mark.parametrize("blurry_bound", [1.0, 1e-9])
+def test_blurry_frames_have_their_own_photometric_bound(tmp_path, monkeypatch, blurry_bound):
+    """A frame routed blurry, and the frame tracked against it as a keyframe, are judged with
+    tracking.max_scale_photometric_blurry; sharp frames against sharp keyframes with max_scale_photometric (here
+    so small that every such alignment fails). Equal bounds (the strict ablation) fail the blurry ones too."""
+    import dataclasses
+
+    from blurbench.slam.frontend import PENDING
+
+    seq = open_sequence("demo:160x120", num_frames=4)
+    cfg = _cfg(final_iterations=0, keyframe_max_gap=2, heldout_every=0, failed_pose="tracked", deblur_iterations=3,
+               **{"tracking.max_scale_photometric": 1e-9, "tracking.max_scale_photometric_blurry": blurry_bound})
+    sysm = SlamSystem(seq, cfg, tmp_path / "o", progress=False)
+    real_classify, real_restore = sysm.router.classify, sysm.router.restore
+
+    def classify(rgb):
+        d = real_classify(rgb)
+        if len(sysm.records) == 2:  # the third frame (a keyframe: max gap 2) is blurry and deblurred
+            d = dataclasses.replace(d, frame_class=PENDING, blurry=True)
+        return d
+
+    def restore(rgb, dec, *a, **k):
+        out = real_restore(rgb, dec, *a, **k)
+        return dataclasses.replace(out, frame_class="deblurred") if dec.frame_class == PENDING else out
+
+    monkeypatch.setattr(sysm.router, "classify", classify)
+    monkeypatch.setattr(sysm.router, "restore", restore)
+    sysm.run()
+    recs = sysm.records
+    assert [r.frame_class for r in recs] == ["sharp", "sharp", "deblurred", "sharp"]
+    assert [r.keyframe for r in recs] == [True, False, True, False]
+    loose = blurry_bound == 1.0
+    assert [r.track_ok for r in recs[1:]] == [False, loose, loose]
+    if loose:  # the accepted alignments' poses are kept: close to the truth
+        _, T = sysm.trajectory()
+        for k in (2, 3):
+            assert np.linalg.norm(T[k][:3, 3] - seq[k].T_wc[:3, 3]) < DEMO_ATE_BOUND_M
+
+
 def test_interrupt_writes_checkpoint_and_resume_finishes(tmp_path, monkeypatch):
     seq = open_sequence("demo:160x120", num_frames=8)
     cfg = _cfg(final_iterations=0, checkpoint_every=1)

@@ -60,6 +60,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .config import TrackingConfig
+
 log = logging.getLogger(__name__)
 
 FIGURES = ("ate_rmse_m", "ate_sim3_rmse_m", "sim3_scale", "ate_kf_rmse_m", "heldout_psnr_db", "heldout_psnr_raw_db",
@@ -185,6 +187,8 @@ KITCHEN_FAST_ROWS = (
     _ours("tracked on deblurred", "deblurred frames tracked on RL-TV's output", track_on="deblurred"),
     _ours("sharp reference", "frames tracked against the most recent sharp keyframe (track_reference sharp)",
           track_reference="sharp"),
+    _ours("strict failure test", "blurry frames' alignments judged with the sharp frames' photometric bound",
+          **{"tracking.max_scale_photometric_blurry": TrackingConfig.max_scale_photometric}),
     _ours("rgb-weighted sharp reference", "photometric-dominant tracking against the most recent sharp keyframe",
           track_reference="sharp", **RGB_WEIGHTED),
     # the map's blur model (issue 15): the default is the paper's system without the BPN and without exposure

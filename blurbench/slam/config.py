@@ -91,6 +91,12 @@ class TrackingConfig:
                                             "finest level's solution for ok (intensity; a robust statistic: the raw "
                                             "RMS is dominated by occlusions and the unregistered depth edges of "
                                             "Kinect data)")
+    max_scale_photometric_blurry: float = _f(0.08, "max_scale_photometric for a frame routed blurry or tracked "
+                                                   "against a keyframe routed blurry (the SLAM tracker: blur raises "
+                                                   "the photometric residual of a correct alignment; measured on "
+                                                   "kitchen-fast inputs the benchmark does not score, seeds 100-103, "
+                                                   "correct alignments next to a burst frame reach 0.075; equal to "
+                                                   "max_scale_photometric: one bound for all)")
     max_scale_depth_m: float = _f(0.05, "largest robust depth residual scale at the finest level's solution for ok "
                                         "(metres)")
     max_translation_m: float = _f(1.0, "largest plausible translation between the two frames for ok (metres)")
@@ -115,7 +121,7 @@ class TrackingConfig:
                               f"{self.photometric_weight}, {self.depth_weight}")
         for name in ("huber_k_photometric", "huber_k_depth", "student_t_nu", "sigma_floor_photometric",
                      "sigma_floor_depth_m", "lm_lambda_max", "inlier_photometric", "max_scale_photometric",
-                     "max_scale_depth_m"):
+                     "max_scale_photometric_blurry", "max_scale_depth_m"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"TrackingConfig.{name} must be > 0, got {getattr(self, name)}")
         if not 0 < self.min_depth_m < self.max_depth_m:

@@ -12,8 +12,10 @@ Per frame ``t`` (processing resolution, :class:`~blurbench.slam.frames.FrameLoad
    Laplacian-ratio test; ``--blur-handling off|all`` are the ablations.
 3. **Track** (:mod:`blurbench.slam.tracker`) sharp and deblurred frames against the last keyframe (constant-velocity
    initialisation, via the previous frame), blurry ones blur-aware, then optionally against a render of the map.
-   Tracking failure (residual, inlier ratio) retries from the keyframe pose, then falls back to the prediction
-   rather than drifting. Failed frames are not tracked: their pose is the prediction (or, ``failed_pose=tracked``,
+   Tracking failure (residual, inlier ratio; the photometric residual bound is looser,
+   ``tracking.max_scale_photometric_blurry``, when the frame or the keyframe was routed blurry: blur raises the
+   residual of a correct alignment) retries from the keyframe pose, then falls back to the prediction rather than
+   drifting. Failed frames are not tracked: their pose is the prediction (or, ``failed_pose=tracked``,
    tracked on the observation).
 4. **Keyframe policy** (:mod:`blurbench.slam.keyframes`): motion, overlap and a maximum gap; a due keyframe waits for
    a sharp frame; held-out frames never are keyframes. :func:`~blurbench.slam.keyframes.build_keyframe` makes it.
@@ -280,7 +282,7 @@ class SlamSystem:
         if dec.frame_class == "failed":  # the metric is undefined on the frame (a constant image): not tracked
             T_wc = T_pred
         else:
-            T_wc, res, track_ok, cur, track_ref = self._track(fr, fr.rgb, T_pred)
+            T_wc, res, track_ok, cur, track_ref = self._track(fr, fr.rgb, T_pred, dec.frame_class)
             tracked = True
             if dec.frame_class == PENDING:
                 fraction = self.prior.exposure_fraction
@@ -299,7 +301,8 @@ class SlamSystem:
                 T_wc, res, tracked, track_ok = T_pred, None, False, False
             elif dec.frame_class == "deblurred" and self.cfg.track_on == "deblurred" and dec.deblurred is not None:
                 ts = time.perf_counter()
-                T_wc, res, track_ok, _, track_ref = self._track(fr, dec.deblurred, T_wc, two_stage=False)
+                T_wc, res, track_ok, _, track_ref = self._track(fr, dec.deblurred, T_wc, dec.frame_class,
+                                                                two_stage=False)
                 stage["track"] += time.perf_counter() - ts
         self.sw.add("track", stage["track"])
         self.sw.add("route", stage["route"])
@@ -339,17 +342,19 @@ class SlamSystem:
             tracked=True, track_ok=True, track_residual=None, inlier_ratio=None, keyframe=True, ref_kf=kf.kf_id,
             T_kf_frame=np.eye(4), time_s=time.perf_counter() - t0, stage_s={"total": time.perf_counter() - t0})
 
-    def _track(self, fr, image: np.ndarray, T_pred: np.ndarray, two_stage: bool = True):
+    def _track(self, fr, image: np.ndarray, T_pred: np.ndarray, frame_class: str, two_stage: bool = True):
         """:meth:`Tracker.track <blurbench.slam.tracker.Tracker.track>` against the tracking reference
         (:meth:`_tracking_keyframe`): ``(T_wc, result, ok, pyramid, (keyframe, its frame))``, the reference for
-        blur-aware tracking and the frame's record."""
+        blur-aware tracking and the frame's record. The success test is the blurry frames' one when the frame
+        (``frame_class``) or the reference keyframe is not ``sharp``."""
         kf, kfr = ref = self._tracking_keyframe(fr, T_pred)
+        blurry = frame_class != "sharp" or kf.frame_class != "sharp"
 
         def last() -> tuple[np.ndarray, bool]:  # the previous frame's pose; is it the reference keyframe?
             rec = self.records[-1]
             return self.pose_of(rec), rec.keyframe and rec.ref_kf == kf.kf_id
 
-        return (*self.tracker.track(fr, image, T_pred, kf, kfr, len(self.records), last, two_stage), ref)
+        return (*self.tracker.track(fr, image, T_pred, kf, kfr, len(self.records), last, two_stage, blurry), ref)
 
     def _add_keyframe(self, fr, T_wc: np.ndarray, inp, info, T_prev_kf_kf: np.ndarray):
         """A new keyframe at ``T_wc`` (``T_prev_kf_kf``: relative to the last keyframe; the first: its world pose):

@@ -3,8 +3,9 @@
 
 - :func:`tracking_image` — the one rule for the image a frame is tracked with and, as a keyframe, tracked against
   (the live loop and a resumed run both take it from here);
-- :class:`Tracker` — ``track(fr, image, T_pred, kf, kf_frame, frame_no, last, two_stage)`` → ``(T_wc, result, ok,
-  pyramid)`` (previous frame, then keyframe, then optionally a render of the map) and ``track_blur_aware``; it
+- :class:`Tracker` — ``track(fr, image, T_pred, kf, kf_frame, frame_no, last, two_stage, blurry)`` → ``(T_wc,
+  result, ok, pyramid)`` (previous frame, then keyframe, then optionally a render of the map; ``blurry``: the
+  frame or the keyframe was routed blurry, a looser photometric success bound) and ``track_blur_aware``; it
   remembers the last tracked frame for the two-stage alignment (``state_dict`` / ``load_state_dict`` for
   checkpoints);
 - :func:`photometric_rms` — the finest-level photometric RMS of a result (``frames.csv``'s ``track_residual``).
@@ -12,6 +13,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any, Callable
 
@@ -55,6 +57,8 @@ class Tracker:
         self.map_size = map_size
         self._prev: tuple[int, Any, np.ndarray, np.ndarray] | None = None
         """(frame number, pyramid, image, depth) of the last tracked frame."""
+        self._blurry_tc: tuple[Any, Any] | None = None
+        """(cfg.tracking, its copy with the blurry frames' photometric bound): made once."""
 
     def _pyramid(self, image: np.ndarray, depth_m: np.ndarray):
         return tracking.prepare_frame(image, depth_m, self.K, self.cfg.tracking.levels, self.device)
@@ -66,12 +70,14 @@ class Tracker:
         return kfr.pyramid
 
     def track(self, fr: SlamFrame, image: np.ndarray, T_pred: np.ndarray, kf, kfr: SlamFrame, frame_no: int,
-              last: Callable[[], tuple[np.ndarray, bool]], two_stage: bool = True
+              last: Callable[[], tuple[np.ndarray, bool]], two_stage: bool = True, blurry: bool = False
               ) -> tuple[np.ndarray, Any, bool, Any]:
         """Pose estimate ``T_wc``, the last tracking result, whether tracking succeeded, and the frame's pyramid.
 
         kf, kfr: the last keyframe and its frame; frame_no: this frame's position among the processed frames;
-        last: ``() -> (T_wc, was a keyframe)`` of the previous frame.
+        last: ``() -> (T_wc, was a keyframe)`` of the previous frame; blurry: the frame or the keyframe was routed
+        blurry, so every alignment's success test bounds the photometric residual scale by
+        ``max_scale_photometric_blurry`` instead of ``max_scale_photometric`` (:meth:`tracking_config`).
 
         Two stages when ``track_previous`` is on and the previous frame was tracked: the frame is first aligned
         to the previous frame (a short baseline, so the constant-velocity guess lies well inside the basin of
@@ -79,7 +85,7 @@ class Tracker:
         drift). Against the keyframe alone, a guess a fraction of a millimetre off can settle in a neighbouring
         minimum along a weakly constrained direction (a planar scene constrains only three degrees of freedom
         geometrically); measured on the demo, `blurbench bench slam`."""
-        tc = self.cfg.tracking
+        tc = self.tracking_config(blurry)
         ref = self.keyframe_pyramid(kfr)
         cur = self._pyramid(image, fr.depth_m)
         T_init, f2f_ok = T_pred, False
@@ -111,18 +117,29 @@ class Tracker:
                 res = r2
         return T_wc, res, ok, cur
 
+    def tracking_config(self, blurry: bool):
+        """The tracking options of an alignment: ``cfg.tracking``, with the photometric success bound of blurry
+        frames (``max_scale_photometric_blurry``) when ``blurry``."""
+        tc = self.cfg.tracking
+        if not blurry or tc.max_scale_photometric_blurry == tc.max_scale_photometric:
+            return tc
+        if self._blurry_tc is None or self._blurry_tc[0] is not tc:
+            self._blurry_tc = (tc, dataclasses.replace(tc, max_scale_photometric=tc.max_scale_photometric_blurry))
+        return self._blurry_tc[1]
+
     def track_blur_aware(self, cur, T_wc: np.ndarray, res, T_prev: np.ndarray, dt_s: float, kf, kfr: SlamFrame,
                          frame_period_s: float):
         """:func:`blurbench.slam.exposure.track_blur_aware` against the keyframe ``kf`` (frame ``kfr``), with the
         velocity from the previous pose (``dt_s`` seconds earlier) to the tracked one, as a twist per frame period
-        (the unit of the exposure candidates). Returns ``(T_wc, result, exposure_fraction)``."""
+        (the unit of the exposure candidates); the frame is blurry, so its success test is the blurry frames' one.
+        Returns ``(T_wc, result, exposure_fraction)``."""
         from .exposure import track_blur_aware
 
         ref = self.keyframe_pyramid(kfr)
         T_ref_cur, r, f = track_blur_aware(ref, kfr.track_image, kfr.depth_m, cur, self.K,
                                            invert_T(kf.T_wc) @ T_wc, res,
                                            velocity(T_prev, T_wc, dt_s) * frame_period_s,
-                                           self.cfg.exposure_candidates, self.cfg.tracking)
+                                           self.cfg.exposure_candidates, self.tracking_config(True))
         return kf.T_wc @ T_ref_cur, r, f
 
     # ---------------------------------------------------------------------------------------------- checkpoints
