@@ -289,6 +289,8 @@ def test_config_validation_and_nested_sections():
         build_config(SlamConfig, {"blur_handling": "sometimes"})
     with pytest.raises(ConfigError, match="mapping"):
         build_config(SlamConfig, {"mapping.windoww": 3})
+    with pytest.raises(ConfigError, match="max_scale_photometric_blurry"):
+        build_config(SlamConfig, {"tracking.max_scale_photometric_blurry": 0.0})
 
 
 def test_cli_slam_runs_and_prints_its_evaluation(tmp_path, monkeypatch, capsys):
