@@ -119,27 +119,34 @@ def test_ablation_modes_route_as_documented(tmp_path):
     assert all(r["detector_score"] == "" for r in rows)
 
 
-@pytest.mark.parametrize("failed_pose", ["predicted", "tracked"])
-def test_failed_frames_extrapolated_or_tracked(tmp_path, monkeypatch, failed_pose):
+def _route_blurry(sysm, monkeypatch, frame: int, restored_class: str) -> None:
+    """Route processed frame ``frame`` of ``sysm``'s run blurry and class its restoration ``restored_class``; the
+    other frames as the detector says."""
     import dataclasses
 
     from blurbench.slam.frontend import PENDING
 
-    seq = open_sequence("demo:160x120", num_frames=6)
-    sysm = SlamSystem(seq, _cfg(final_iterations=0, failed_pose=failed_pose), tmp_path / "o", progress=False)
     real_classify, real_restore = sysm.router.classify, sysm.router.restore
 
     def classify(rgb):
         d = real_classify(rgb)
-        if len(sysm.records) == 4:  # the fifth frame is blurry ...
+        if len(sysm.records) == frame:
             d = dataclasses.replace(d, frame_class=PENDING, blurry=True)
         return d
 
-    def restore(rgb, dec, *a, **k):  # ... and its deblurring fails
-        return dataclasses.replace(real_restore(rgb, dec, *a, **k), frame_class="failed")
+    def restore(rgb, dec, *a, **k):
+        out = real_restore(rgb, dec, *a, **k)
+        return dataclasses.replace(out, frame_class=restored_class) if dec.frame_class == PENDING else out
 
     monkeypatch.setattr(sysm.router, "classify", classify)
     monkeypatch.setattr(sysm.router, "restore", restore)
+
+
+@pytest.mark.parametrize("failed_pose", ["predicted", "tracked"])
+def test_failed_frames_extrapolated_or_tracked(tmp_path, monkeypatch, failed_pose):
+    seq = open_sequence("demo:160x120", num_frames=6)
+    sysm = SlamSystem(seq, _cfg(final_iterations=0, failed_pose=failed_pose), tmp_path / "o", progress=False)
+    _route_blurry(sysm, monkeypatch, 4, "failed")  # the fifth frame is blurry and its deblurring fails
     sysm.run()
     ts, T = sysm.trajectory()
     rec = sysm.records[4]
@@ -161,28 +168,11 @@ def test_track_reference_skips_a_blurry_keyframe(tmp_path, monkeypatch, referenc
     """track_reference=sharp: the frame after a deblurred keyframe is tracked against the sharp keyframe before it
     (and recorded relative to it); last: against the deblurred one. Both track it close to the truth, in either
     mode (parallel: through the front end's snapshots of the back end)."""
-    import dataclasses
-
-    from blurbench.slam.frontend import PENDING
-
     seq = open_sequence("demo:160x120", num_frames=5)
     cfg = _cfg(final_iterations=0, keyframe_max_gap=2, heldout_every=0, track_reference=reference,
                failed_pose="tracked", deblur_iterations=3, mode=mode)
     sysm = SlamSystem(seq, cfg, tmp_path / "o", progress=False)
-    real_classify, real_restore = sysm.router.classify, sysm.router.restore
-
-    def classify(rgb):
-        d = real_classify(rgb)
-        if len(sysm.records) == 2:  # the third frame (a keyframe: max gap 2) is blurry and deblurred
-            d = dataclasses.replace(d, frame_class=PENDING, blurry=True)
-        return d
-
-    def restore(rgb, dec, *a, **k):
-        out = real_restore(rgb, dec, *a, **k)
-        return dataclasses.replace(out, frame_class="deblurred") if dec.frame_class == PENDING else out
-
-    monkeypatch.setattr(sysm.router, "classify", classify)
-    monkeypatch.setattr(sysm.router, "restore", restore)
+    _route_blurry(sysm, monkeypatch, 2, "deblurred")  # the third frame (a keyframe: max gap 2)
     sysm.run()
     recs = sysm.records
     assert [r.keyframe for r in recs] == [True, False, True, False, True]
@@ -207,28 +197,11 @@ def test_blurry_frames_have_their_own_photometric_bound(tmp_path, monkeypatch, b
     """A frame routed blurry, and the frame tracked against it as a keyframe, are judged with
     tracking.max_scale_photometric_blurry; sharp frames against sharp keyframes with max_scale_photometric (here
     so small that every such alignment fails). Equal bounds (the strict ablation) fail the blurry ones too."""
-    import dataclasses
-
-    from blurbench.slam.frontend import PENDING
-
     seq = open_sequence("demo:160x120", num_frames=4)
     cfg = _cfg(final_iterations=0, keyframe_max_gap=2, heldout_every=0, failed_pose="tracked", deblur_iterations=3,
                **{"tracking.max_scale_photometric": 1e-9, "tracking.max_scale_photometric_blurry": blurry_bound})
     sysm = SlamSystem(seq, cfg, tmp_path / "o", progress=False)
-    real_classify, real_restore = sysm.router.classify, sysm.router.restore
-
-    def classify(rgb):
-        d = real_classify(rgb)
-        if len(sysm.records) == 2:  # the third frame (a keyframe: max gap 2) is blurry and deblurred
-            d = dataclasses.replace(d, frame_class=PENDING, blurry=True)
-        return d
-
-    def restore(rgb, dec, *a, **k):
-        out = real_restore(rgb, dec, *a, **k)
-        return dataclasses.replace(out, frame_class="deblurred") if dec.frame_class == PENDING else out
-
-    monkeypatch.setattr(sysm.router, "classify", classify)
-    monkeypatch.setattr(sysm.router, "restore", restore)
+    _route_blurry(sysm, monkeypatch, 2, "deblurred")  # the third frame (a keyframe: max gap 2)
     sysm.run()
     recs = sysm.records
     assert [r.frame_class for r in recs] == ["sharp", "sharp", "deblurred", "sharp"]
