@@ -57,8 +57,6 @@ class Tracker:
         self.map_size = map_size
         self._prev: tuple[int, Any, np.ndarray, np.ndarray] | None = None
         """(frame number, pyramid, image, depth) of the last tracked frame."""
-        self._blurry_tc: tuple[Any, Any] | None = None
-        """(cfg.tracking, its copy with the blurry frames' photometric bound): made once."""
 
     def _pyramid(self, image: np.ndarray, depth_m: np.ndarray):
         return tracking.prepare_frame(image, depth_m, self.K, self.cfg.tracking.levels, self.device)
@@ -123,9 +121,7 @@ class Tracker:
         tc = self.cfg.tracking
         if not blurry or tc.max_scale_photometric_blurry == tc.max_scale_photometric:
             return tc
-        if self._blurry_tc is None or self._blurry_tc[0] is not tc:
-            self._blurry_tc = (tc, dataclasses.replace(tc, max_scale_photometric=tc.max_scale_photometric_blurry))
-        return self._blurry_tc[1]
+        return dataclasses.replace(tc, max_scale_photometric=tc.max_scale_photometric_blurry)
 
     def track_blur_aware(self, cur, T_wc: np.ndarray, res, T_prev: np.ndarray, dt_s: float, kf, kfr: SlamFrame,
                          frame_period_s: float):
