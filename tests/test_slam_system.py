@@ -214,6 +214,24 @@ def test_blurry_frames_have_their_own_photometric_bound(tmp_path, monkeypatch, b
             assert np.linalg.norm(T[k][:3, 3] - seq[k].T_wc[:3, 3]) < DEMO_ATE_BOUND_M
 
 
+@pytest.mark.parametrize("blurry_bound", [1.0, 1e-9])
+def test_a_blurry_previous_frame_loosens_the_frame_to_frame_bound(tmp_path, monkeypatch, blurry_bound):
+    """The frame-to-frame alignment of a sharp frame to a previous frame routed blurry (not a keyframe) is judged
+    with the blurry bound, its alignment to the sharp keyframe with the sharp one (here failing every time): the
+    frame is tracked through the frame-to-frame stage exactly when the blurry bound passes."""
+    seq = open_sequence("demo:160x120", num_frames=4)
+    cfg = _cfg(final_iterations=0, keyframe_max_gap=10, heldout_every=0, failed_pose="tracked", deblur_iterations=3,
+               **{"tracking.max_scale_photometric": 1e-9, "tracking.max_scale_photometric_blurry": blurry_bound})
+    sysm = SlamSystem(seq, cfg, tmp_path / "o", progress=False)
+    _route_blurry(sysm, monkeypatch, 2, "deblurred")  # the third frame, not a keyframe
+    sysm.run()
+    recs = sysm.records
+    assert [r.frame_class for r in recs] == ["sharp", "sharp", "deblurred", "sharp"]
+    assert [r.keyframe for r in recs] == [True, False, False, False]
+    loose = blurry_bound == 1.0
+    assert [r.track_ok for r in recs[1:]] == [False, loose, loose]
+
+
 def test_interrupt_writes_checkpoint_and_resume_finishes(tmp_path, monkeypatch):
     seq = open_sequence("demo:160x120", num_frames=8)
     cfg = _cfg(final_iterations=0, checkpoint_every=1)

@@ -91,8 +91,8 @@ class TrackingConfig:
                                             "finest level's solution for ok (intensity; a robust statistic: the raw "
                                             "RMS is dominated by occlusions and the unregistered depth edges of "
                                             "Kinect data)")
-    max_scale_photometric_blurry: float = _f(0.08, "max_scale_photometric for a frame routed blurry or tracked "
-                                                   "against a keyframe routed blurry (the SLAM tracker: blur raises "
+    max_scale_photometric_blurry: float = _f(0.08, "max_scale_photometric for an alignment with a frame routed "
+                                                   "blurry on either side (the SLAM tracker: blur raises "
                                                    "the photometric residual of a correct alignment; measured on "
                                                    "kitchen-fast inputs the benchmark does not score, seeds 100-103, "
                                                    "correct alignments next to a burst frame reach 0.075; equal to "

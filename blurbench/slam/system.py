@@ -13,7 +13,7 @@ Per frame ``t`` (processing resolution, :class:`~blurbench.slam.frames.FrameLoad
 3. **Track** (:mod:`blurbench.slam.tracker`) sharp and deblurred frames against the last keyframe (constant-velocity
    initialisation, via the previous frame), blurry ones blur-aware, then optionally against a render of the map.
    Tracking failure (residual, inlier ratio; the photometric residual bound is looser,
-   ``tracking.max_scale_photometric_blurry``, when the frame or the keyframe was routed blurry: blur raises the
+   ``tracking.max_scale_photometric_blurry``, when either frame of the alignment was routed blurry: blur raises the
    residual of a correct alignment) retries from the keyframe pose, then falls back to the prediction rather than
    drifting. Failed frames are not tracked: their pose is the prediction (or, ``failed_pose=tracked``,
    tracked on the observation).
@@ -345,15 +345,16 @@ class SlamSystem:
     def _track(self, fr, image: np.ndarray, T_pred: np.ndarray, frame_class: str, two_stage: bool = True):
         """:meth:`Tracker.track <blurbench.slam.tracker.Tracker.track>` against the tracking reference
         (:meth:`_tracking_keyframe`): ``(T_wc, result, ok, pyramid, (keyframe, its frame))``, the reference for
-        blur-aware tracking and the frame's record. The success test is the blurry frames' one when the frame
-        (``frame_class``) or the reference keyframe is not ``sharp``."""
+        blur-aware tracking and the frame's record. An alignment's success test is the blurry frames' one when
+        either of its two frames (this one: ``frame_class``; the previous frame; the reference keyframe) is not
+        ``sharp``."""
         kf, kfr = ref = self._tracking_keyframe(fr, T_pred)
-        blurry = frame_class != "sharp" or kf.frame_class != "sharp"
 
-        def last() -> tuple[np.ndarray, bool]:  # the previous frame's pose; is it the reference keyframe?
+        def last() -> tuple[np.ndarray, bool, bool]:  # the previous frame's pose; the reference keyframe? blurry?
             rec = self.records[-1]
-            return self.pose_of(rec), rec.keyframe and rec.ref_kf == kf.kf_id
+            return self.pose_of(rec), rec.keyframe and rec.ref_kf == kf.kf_id, rec.frame_class != "sharp"
 
+        blurry = frame_class != "sharp"
         return (*self.tracker.track(fr, image, T_pred, kf, kfr, len(self.records), last, two_stage, blurry), ref)
 
     def _add_keyframe(self, fr, T_wc: np.ndarray, inp, info, T_prev_kf_kf: np.ndarray):

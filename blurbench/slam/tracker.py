@@ -4,8 +4,8 @@
 - :func:`tracking_image` — the one rule for the image a frame is tracked with and, as a keyframe, tracked against
   (the live loop and a resumed run both take it from here);
 - :class:`Tracker` — ``track(fr, image, T_pred, kf, kf_frame, frame_no, last, two_stage, blurry)`` → ``(T_wc,
-  result, ok, pyramid)`` (previous frame, then keyframe, then optionally a render of the map; ``blurry``: the
-  frame or the keyframe was routed blurry, a looser photometric success bound) and ``track_blur_aware``; it
+  result, ok, pyramid)`` (previous frame, then keyframe, then optionally a render of the map; an alignment with a
+  frame routed blurry on either side has a looser photometric success bound) and ``track_blur_aware``; it
   remembers the last tracked frame for the two-stage alignment (``state_dict`` / ``load_state_dict`` for
   checkpoints);
 - :func:`photometric_rms` — the finest-level photometric RMS of a result (``frames.csv``'s ``track_residual``).
@@ -72,10 +72,12 @@ class Tracker:
               ) -> tuple[np.ndarray, Any, bool, Any]:
         """Pose estimate ``T_wc``, the last tracking result, whether tracking succeeded, and the frame's pyramid.
 
-        kf, kfr: the last keyframe and its frame; frame_no: this frame's position among the processed frames;
-        last: ``() -> (T_wc, was a keyframe)`` of the previous frame; blurry: the frame or the keyframe was routed
-        blurry, so every alignment's success test bounds the photometric residual scale by
-        ``max_scale_photometric_blurry`` instead of ``max_scale_photometric`` (:meth:`tracking_config`).
+        kf, kfr: the reference keyframe and its frame; frame_no: this frame's position among the processed frames;
+        last: ``() -> (T_wc, was a keyframe, was routed blurry)`` of the previous frame; blurry: this frame was
+        routed blurry. An alignment whose two images include a frame routed blurry (this frame, the previous frame
+        of the frame-to-frame stage, the keyframe — ``kf.frame_class`` not ``sharp``) bounds its photometric
+        residual scale by ``max_scale_photometric_blurry`` instead of ``max_scale_photometric``
+        (:meth:`tracking_config`); the alignment to a render of the map judges this frame's class only.
 
         Two stages when ``track_previous`` is on and the previous frame was tracked: the frame is first aligned
         to the previous frame (a short baseline, so the constant-velocity guess lies well inside the basin of
@@ -83,15 +85,16 @@ class Tracker:
         drift). Against the keyframe alone, a guess a fraction of a millimetre off can settle in a neighbouring
         minimum along a weakly constrained direction (a planar scene constrains only three degrees of freedom
         geometrically); measured on the demo, `blurbench bench slam`."""
-        tc = self.tracking_config(blurry)
+        tc = self.tracking_config(blurry or kf.frame_class != "sharp")
         ref = self.keyframe_pyramid(kfr)
         cur = self._pyramid(image, fr.depth_m)
         T_init, f2f_ok = T_pred, False
         prev = self._prev
         if two_stage and self.cfg.track_previous and prev is not None and prev[0] == frame_no - 1:
-            T_prev, was_kf = last()
+            T_prev, was_kf, prev_blurry = last()
             if not was_kf:
-                r0 = tracking.track(prev[1], cur, invert_T(T_prev) @ T_pred, tc)
+                tc_prev = self.tracking_config(blurry or prev_blurry)
+                r0 = tracking.track(prev[1], cur, invert_T(T_prev) @ T_pred, tc_prev)
                 if r0.ok:
                     T_init, f2f_ok = T_prev @ r0.T_ref_cur, True
         self._prev = None
@@ -109,7 +112,7 @@ class Tracker:
             rd = out.depth_normalised.cpu().numpy().astype(np.float32)
             rd[out.alpha.cpu().numpy() < 0.5] = 0
             rgb = (out.rgb.clamp(0, 1) * 255).round().byte().cpu().numpy()
-            r2 = tracking.track(self._pyramid(rgb, rd), cur, np.eye(4), tc)
+            r2 = tracking.track(self._pyramid(rgb, rd), cur, np.eye(4), self.tracking_config(blurry))
             if r2.ok:
                 T_wc = T_wc @ r2.T_ref_cur
                 res = r2
