@@ -137,7 +137,13 @@ def test_targets_of_the_kitchen_suite():
     assert t["ATE default <= 0.8 x OpenCV odometry, beyond the spread"]["ok"]
     assert t["held-out PSNR default >= off + 1 dB"]["ok"]
     assert t["throughput >= 0.5 frames/s (whole run)"]["ok"]
+    assert not t["throughput >= 2 frames/s (whole run; issue 16)"]["ok"]  # 1.0 frames/s
+    assert t["throughput: deblurring keyframes only vs every blurry frame, beyond the spread"] is None  # no row
     assert not t["RGB-weighted tracking: blur effect (off vs default) beyond the spread"]["ok"]  # within the spread
+    res["restore every blurry frame"] = {s: _result(0.010 + 0.0005 * s, 24.0 + 0.1 * s, fps=0.8 - 0.01 * s)
+                                         for s in range(3)}
+    t = B.targets("kitchen", B.aggregate(res), res)
+    assert t["throughput: deblurring keyframes only vs every blurry frame, beyond the spread"]["ok"]
     res["off"] = {s: _result(0.0102 + 0.0005 * s, 24.5) for s in range(3)}
     t = B.targets("kitchen", B.aggregate(res), res)
     assert not t["ATE default <= 0.9 x off, beyond the spread"]["ok"]

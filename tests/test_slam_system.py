@@ -78,7 +78,7 @@ def test_end_to_end_outputs_and_accuracy(demo_run):
     assert traj.shape == (len(seq), 8)
     assert np.allclose(traj[:, 0], seq.timestamps_s, atol=1e-6)
     rows = list(csv.DictReader(open(out / "frames.csv")))
-    assert len(rows) == len(seq) and {r["class"] for r in rows} <= {"sharp", "deblurred", "failed"}
+    assert len(rows) == len(seq) and {r["class"] for r in rows} <= {"sharp", "blurry", "deblurred", "failed"}
     assert sum(int(r["keyframe"]) for r in rows) == res.keyframes == len(np.loadtxt(out / "keyframes.txt", ndmin=2))
     ply = read_gaussian_ply(out / "map.ply")
     assert len(ply["means"]) == res.gaussians > 1000 and np.isfinite(ply["means"]).all()
@@ -145,7 +145,9 @@ def _route_blurry(sysm, monkeypatch, frame: int, restored_class: str) -> None:
 @pytest.mark.parametrize("failed_pose", ["predicted", "tracked"])
 def test_failed_frames_extrapolated_or_tracked(tmp_path, monkeypatch, failed_pose):
     seq = open_sequence("demo:160x120", num_frames=6)
-    sysm = SlamSystem(seq, _cfg(final_iterations=0, failed_pose=failed_pose), tmp_path / "o", progress=False)
+    # restore_frames=all: the fifth frame is no keyframe, so with failed_pose=tracked it would not be deblurred
+    sysm = SlamSystem(seq, _cfg(final_iterations=0, failed_pose=failed_pose, restore_frames="all"), tmp_path / "o",
+                      progress=False)
     _route_blurry(sysm, monkeypatch, 4, "failed")  # the fifth frame is blurry and its deblurring fails
     sysm.run()
     ts, T = sysm.trajectory()
@@ -223,13 +225,51 @@ def test_a_blurry_previous_frame_loosens_the_frame_to_frame_bound(tmp_path, monk
     cfg = _cfg(final_iterations=0, keyframe_max_gap=10, heldout_every=0, failed_pose="tracked", deblur_iterations=3,
                **{"tracking.max_scale_photometric": 1e-9, "tracking.max_scale_photometric_blurry": blurry_bound})
     sysm = SlamSystem(seq, cfg, tmp_path / "o", progress=False)
-    _route_blurry(sysm, monkeypatch, 2, "deblurred")  # the third frame, not a keyframe
+    _route_blurry(sysm, monkeypatch, 2, "deblurred")  # the third frame, not a keyframe (so not deblurred)
     sysm.run()
     recs = sysm.records
-    assert [r.frame_class for r in recs] == ["sharp", "sharp", "deblurred", "sharp"]
+    assert [r.frame_class for r in recs] == ["sharp", "sharp", "blurry", "sharp"]
     assert [r.keyframe for r in recs] == [True, False, False, False]
     loose = blurry_bound == 1.0
     assert [r.track_ok for r in recs[1:]] == [False, loose, loose]
+
+
+def _restored_run(tmp_path, monkeypatch, name, **kw):
+    """A 6-frame demo run with processed frames 2 (no keyframe) and 3 (a keyframe: max gap 3) routed blurry and
+    deblurred: ``(records, trajectory, frames Router.restore was called on)``."""
+    seq = open_sequence("demo:160x120", num_frames=6)
+    cfg = _cfg(final_iterations=0, keyframe_max_gap=3, heldout_every=0, deblur_iterations=3, **kw)
+    sysm = SlamSystem(seq, cfg, tmp_path / name, progress=False)
+    for k in (2, 3):
+        _route_blurry(sysm, monkeypatch, k, "deblurred")
+    restored = []
+    real = sysm.router.restore
+
+    def restore(rgb, dec, *a, **k):
+        restored.append(len(sysm.records))
+        return real(rgb, dec, *a, **k)
+
+    monkeypatch.setattr(sysm.router, "restore", restore)
+    sysm.run()
+    return sysm.records, sysm.trajectory()[1], restored
+
+
+def test_restore_frames_keyframes_deblurs_only_what_is_used(tmp_path, monkeypatch):
+    """restore_frames=keyframes deblurs the blurry keyframe only (the other blurry frame stays ``blurry``) and gives
+    exactly the trajectory of restore_frames=all; where the pose depends on the restoration (failed_pose=predicted)
+    every blurry frame is deblurred."""
+    recs_all, T_all, restored_all = _restored_run(tmp_path, monkeypatch, "all", restore_frames="all")
+    recs_kf, T_kf, restored_kf = _restored_run(tmp_path, monkeypatch, "kf", restore_frames="keyframes")
+    assert [r.keyframe for r in recs_all] == [True, False, False, True, False, False]
+    assert [r.frame_class for r in recs_all][1:5] == ["sharp", "deblurred", "deblurred", "sharp"]
+    assert [r.frame_class for r in recs_kf][1:5] == ["sharp", "blurry", "deblurred", "sharp"]
+    assert restored_all == [2, 3] and restored_kf == [3]
+    assert recs_kf[2].laplacian_ratio is None and recs_kf[3].laplacian_ratio == recs_all[3].laplacian_ratio
+    np.testing.assert_array_equal(T_kf, T_all)
+    _, _, restored_pred = _restored_run(tmp_path, monkeypatch, "pred", restore_frames="keyframes", failed_pose="predicted")
+    assert restored_pred == [2, 3]
+    with pytest.raises(ConfigError, match="restore_frames"):
+        _cfg(restore_frames="some")
 
 
 def test_interrupt_writes_checkpoint_and_resume_finishes(tmp_path, monkeypatch):

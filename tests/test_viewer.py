@@ -285,7 +285,7 @@ def test_rerun_viewer_logs_loop_edges_between_the_keyframes(tmp_path):
     seg = _col(rows["/" + RERUN_ENTITIES["loops"]], "LineStrips3D:strips")[-1]["LineStrips3D:strips"]
     np.testing.assert_allclose(seg, [[[0.1, 0, 0], [0.0, 0, 0]]])  # keyframe 2 -> keyframe 0
     codes = [r["Scalars:scalars"][0] for r in _col(rows["/" + RERUN_ENTITIES["class_code"]], "Scalars:scalars")]
-    assert codes == [0.0, 1.0, 2.0]  # sharp, deblurred, failed
+    assert codes == [0.0, 2.0, 3.0]  # sharp, deblurred, failed (FRAME_CLASS_CODES)
     events = [r["TextLog:text"][0] for r in _col(rows["/" + RERUN_ENTITIES["events"]], "TextLog:text")]
     assert any("loop closed: keyframe 2 -> 0" in e for e in events)
 
@@ -358,3 +358,13 @@ def test_map_preview_is_an_even_deterministic_subsample():
     assert map_preview(means, colours, 0) is None and map_preview(means[:0], colours[:0], 5) is None
     full, _, _ = map_preview(means.numpy(), colours.numpy(), 100)
     np.testing.assert_array_equal(full, means.numpy())
+
+
+def test_class_codes_follow_the_front_ends_classes():
+    """frame/class_code numbers the classes in the front end's order (viewer.py spells them out to stay torch-free)."""
+    from blurbench.evaluation.plots import CLASS_COLOURS
+    from blurbench.slam.frontend import FRAME_CLASSES
+    from blurbench.slam.viewer import FRAME_CLASS_CODES
+
+    assert list(FRAME_CLASS_CODES) == list(FRAME_CLASSES) == list(CLASS_COLOURS)
+    assert list(FRAME_CLASS_CODES.values()) == list(range(len(FRAME_CLASSES)))

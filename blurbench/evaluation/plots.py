@@ -101,7 +101,7 @@ def write_trajectory_plots(res: TrajectoryEvaluation, out_dir: Path) -> list[Pat
 # ----------------------------------------------------------------------------------------------------------
 # figures of the leaderboard page (evaluation/page.py): PNG bytes, small, for embedding as data URIs
 
-CLASS_COLOURS = {"sharp": "tab:green", "deblurred": "tab:orange", "failed": "tab:red"}
+CLASS_COLOURS = {"sharp": "tab:green", "blurry": "tab:purple", "deblurred": "tab:orange", "failed": "tab:red"}
 """Colour of each frame class (``frames.csv`` ``class``) in the page's figures; any other class is grey."""
 
 
@@ -125,10 +125,10 @@ def trajectory_top_png(res: TrajectoryEvaluation, dpi: int = 72, title: str = ""
 
 
 def _class_handles(classes: list[str]) -> list:
-    """Legend handles of the classes present (the three known ones first, in routing order)."""
+    """Legend handles of the classes present (the known ones first, in routing order)."""
     from matplotlib.lines import Line2D
 
-    seen = [c for c in ("sharp", "deblurred", "failed") if c in classes]
+    seen = [c for c in CLASS_COLOURS if c in classes]
     seen += sorted({c for c in classes if c not in CLASS_COLOURS})
     handles = [Line2D([], [], ls="", marker="o", ms=5, color=CLASS_COLOURS.get(c, "0.5"), label=c) for c in seen]
     return handles

@@ -159,6 +159,8 @@ KITCHEN_ROWS = (
     _ours("frame-to-model", "every pose refined against a render of the map", refine_with_map=True),
     _ours("parallel", "--mode parallel: the map back end in its own worker thread, the front end at frame rate",
           mode="parallel"),
+    _ours("restore every blurry frame", "every blurry frame deblurred, not only keyframes (the same trajectory; "
+          "the time it costs)", restore_frames="all"),
     Row("opencv", "opencv", {}, "blurred", "cv2.Odometry RGB-D, chained frame to frame"),
 )
 DEMO_ROWS = (
@@ -191,6 +193,8 @@ KITCHEN_FAST_ROWS = (
           **{"tracking.max_scale_photometric_blurry": TrackingConfig.max_scale_photometric}),
     _ours("rgb-weighted sharp reference", "photometric-dominant tracking against the most recent sharp keyframe",
           track_reference="sharp", **RGB_WEIGHTED),
+    _ours("restore every blurry frame", "every blurry frame deblurred, not only keyframes (the same trajectory; "
+          "the time it costs)", restore_frames="all"),
     # the map's blur model (issue 15): the default is the paper's system without the BPN and without exposure
     # trajectory optimisation; these rows add them (the paper's ablation read from the other side)
     _ours("bpn", "the Blur Proposal Network for non-sharp keyframes", **{"mapping.bpn": True}),
@@ -463,6 +467,10 @@ def targets(suite: str, agg: dict[str, dict[str, Any]], results) -> dict[str, An
         f = fig("default", "fps")
         checks["throughput >= 0.5 frames/s (whole run)"] = None if f is None else {"mean": f["mean"],
                                                                                    "ok": f["mean"] >= 0.5}
+        checks["throughput >= 2 frames/s (whole run; issue 16)"] = None if f is None else {
+            "mean": f["mean"], "ok": f["mean"] >= 2.0}
+        check("throughput: deblurring keyframes only vs every blurry frame, beyond the spread", "default",
+              "restore every blurry frame", "fps", "higher")
     if suite == "kitchen-defocus":
         check("the suite's blur limits mapping: sharp-input control's held-out PSNR above off's, beyond the spread",
               "sharp input", "off", "heldout_psnr_db", "higher")

@@ -25,6 +25,7 @@ DEBLURRED_TARGETS = ("deblurred", "blur_model")
 TRACK_ON = ("observed", "deblurred")
 TRACK_REFERENCES = ("last", "sharp")
 FAILED_POSES = ("tracked", "predicted")
+RESTORE_FRAMES = ("keyframes", "all")
 SLAM_MODES = ("sequential", "parallel")
 """How the front end and the map back end share the run (:mod:`blurbench.slam.backend`)."""
 KERNELS = ("huber", "student_t")
@@ -711,6 +712,12 @@ class SlamConfig:
     exposure_candidates: tuple[float, ...] = _f((0.25, 0.5, 0.75, 1.0), "blur_aware_tracking: exposures tried, as "
                                                                          "fractions of the frame interval (0, the "
                                                                          "plain alignment, always competes)")
+    restore_frames: str = _f("keyframes", "which blurry frames are deblurred (and classed deblurred or failed): "
+                                          "keyframes - those made keyframes, and every one when its pose depends "
+                                          "on it (failed_pose=predicted, track_on=deblurred); the others keep the "
+                                          "class blurry, with the trajectory of 'all' (the bench slam row 'restore "
+                                          "every blurry frame' measures the time saved) - or all",
+                             choices=RESTORE_FRAMES)
     failed_pose: str = _f("tracked", "pose of a frame whose deblurring failed: tracked (the alignment of the "
                                      "observation, when the tracker reports success) or predicted (constant "
                                      "velocity, the paper's Algorithm 1)", choices=FAILED_POSES)
@@ -819,6 +826,8 @@ class SlamConfig:
             raise ConfigError("parallel_threads must be at least 1")
         if self.stride < 1:
             raise ConfigError("stride must be >= 1")
+        if self.restore_frames not in RESTORE_FRAMES:
+            raise ConfigError(f"restore_frames must be one of {', '.join(RESTORE_FRAMES)}, got {self.restore_frames!r}")
         if self.failed_pose not in FAILED_POSES:
             raise ConfigError(f"failed_pose must be tracked or predicted, got {self.failed_pose!r}")
         if any(not 0 < f <= 2 for f in self.exposure_candidates):

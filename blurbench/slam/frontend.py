@@ -62,9 +62,13 @@ from .deblur import Deblurrer, motion_blur_field
 DETECTOR_SCHEMA = "blurbench.detector.v1"
 """``blurbench.metrics.detector.SCHEMA``, the format of ``detector.json`` (spelled out here so that importing the
 front end does not import the metric panel; a test keeps the two equal)."""
-FRAME_CLASSES = ("sharp", "deblurred", "failed")
+FRAME_CLASSES = ("sharp", "blurry", "deblurred", "failed")
+"""The classes of a frame (``frames.csv`` ``class``): sharp; blurry — routed blurry and not deblurred (with
+``restore_frames=keyframes``, a frame that became no keyframe); deblurred or failed — :meth:`Router.restore`'s
+success test."""
 PENDING = "blurry"
-"""The class of a frame :meth:`Router.classify` found blurry, before :meth:`Router.restore` decides."""
+"""The class of a frame :meth:`Router.classify` found blurry, before :meth:`Router.restore` decides (and after, for
+a frame never restored)."""
 
 _REPO_DETECTOR = Path(__file__).resolve().parents[2] / "reports" / "study" / "detector.json"
 _PACKAGE_DETECTOR = "detector_default.json"

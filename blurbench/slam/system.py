@@ -9,7 +9,8 @@ Per frame ``t`` (processing resolution, :class:`~blurbench.slam.frames.FrameLoad
    motion-blur field through the frame's depth.
 2. **Route** (:class:`blurbench.slam.frontend.Router`): the detector scores the frame; blurry frames are deblurred
    (:mod:`blurbench.slam.deblur`, the motion field as kernel) and classed ``deblurred`` or ``failed`` by the
-   Laplacian-ratio test; ``--blur-handling off|all`` are the ablations.
+   Laplacian-ratio test (``restore_frames=keyframes``: only those that become keyframes or whose pose depends on it;
+   the others stay ``blurry``); ``--blur-handling off|all`` are the ablations.
 3. **Track** (:mod:`blurbench.slam.tracker`) sharp and deblurred frames against the last keyframe (constant-velocity
    initialisation, via the previous frame), blurry ones blur-aware, then optionally against a render of the map.
    Tracking failure (residual, inlier ratio; the photometric residual bound is looser,
@@ -292,8 +293,9 @@ class SlamSystem:
                         cur, T_wc, res, T_prev, dt, kf, kfr, self.prior.frame_period_s)
         stage["track"] = time.perf_counter() - ts
         ex = self.prior.exposure(T_wc, T_prev, dt, fraction)
-        # 2'. route (the deblurring half, with the exposure of the tracked pose), 3'. track the deblurred image
-        if dec.frame_class == PENDING:
+        # 2'. route (the deblurring half, with the exposure of the tracked pose), 3'. track the deblurred image;
+        # restore_frames=keyframes: only where the pose depends on it, else once the frame is made a keyframe
+        if dec.frame_class == PENDING and self._restore_before_keyframe_policy():
             ts = time.perf_counter()
             dec = self.router.restore(fr.rgb, dec, None, fr.depth_m, K=self.K, exposure=ex)
             stage["route"] += time.perf_counter() - ts
@@ -310,6 +312,11 @@ class SlamSystem:
         last_kf, _ = self._last_keyframe()
         T_kf_cur = invert_T(last_kf.T_wc) @ T_wc
         is_kf = self.policy.decide(fr, k, T_kf_cur, dec.frame_class, last_kf.frame_index)
+        if is_kf and dec.frame_class == PENDING:  # a blurry keyframe is restored for the map
+            ts = time.perf_counter()
+            dec = self.router.restore(fr.rgb, dec, None, fr.depth_m, K=self.K, exposure=ex)
+            stage["route"] += time.perf_counter() - ts
+            self.sw.add("route", time.perf_counter() - ts)
         ts = time.perf_counter()
         if is_kf:
             inp = keyframe_input(dec, invert_T(ex.T_c_start_c_mid), invert_T(ex.T_c_end_c_mid))
@@ -328,6 +335,15 @@ class SlamSystem:
             tracked=tracked, track_ok=track_ok, track_residual=None if res is None else photometric_rms(res),
             inlier_ratio=None if res is None else float(res.inlier_ratio), keyframe=is_kf, ref_kf=ref,
             T_kf_frame=T_rel, time_s=total, stage_s=stage, exposure_fraction=fraction)
+
+    def _restore_before_keyframe_policy(self) -> bool:
+        """A blurry frame is deblurred before the keyframe policy (so every blurry frame is): ``restore_frames=all``,
+        or the frame's pose depends on its restoration (``failed_pose=predicted``: a failed frame is placed at the
+        prediction; ``track_on=deblurred``: a deblurred frame is tracked on the output). Otherwise only a blurry
+        frame made a keyframe is deblurred — the policy reads only whether a frame is sharp, so the trajectory is
+        the same — and the others keep the class ``blurry``."""
+        c = self.cfg
+        return c.restore_frames == "all" or c.failed_pose == "predicted" or c.track_on == "deblurred"
 
     def _first_frame(self, k: int, frame, fr, t0: float) -> FrameRecord:
         """The first frame anchors the map as the first keyframe: at the ground-truth pose when known (comparable

@@ -56,7 +56,7 @@ log = logging.getLogger(__name__)
 __all__ = ["FinalState", "RERUN_ENTITIES", "RerunViewer", "RunInfo", "SlamViewer", "VIEWERS", "ViewerHook",
            "create_viewer", "map_preview", "register_viewer", "viewer_from_options"]
 
-FRAME_CLASS_CODES = {"sharp": 0, "deblurred": 1, "failed": 2}
+FRAME_CLASS_CODES = {"sharp": 0, "blurry": 1, "deblurred": 2, "failed": 3}
 """``frame/class_code``: the frame class as a number (a time series beside the score), in the order of
 :data:`blurbench.slam.frontend.FRAME_CLASSES` (not imported: this module stays torch-free for the command line)."""
 
@@ -73,7 +73,7 @@ RERUN_ENTITIES = {
     "final_aligned": "world/final/estimate_se3",        # ... aligned as metrics.json's evaluation aligned it
     "score": "frame/detector_score",          # Scalars per frame
     "threshold": "frame/threshold",           # Scalars per frame
-    "class": "frame/class",                   # TextLog per frame: sharp | deblurred | failed
+    "class": "frame/class",                   # TextLog per frame: sharp | blurry | deblurred | failed
     "class_code": "frame/class_code",         # Scalars per frame (FRAME_CLASS_CODES)
     "render": "renders/keyframe/render",      # at the end, at each keyframe's frame: the map's render ...
     "render_gt": "renders/keyframe/groundtruth",        # ... beside the sharp ground truth
@@ -517,8 +517,8 @@ class RerunViewer(SlamViewer):
             "first frame is anchored at its ground-truth pose, so the gap to `world/groundtruth` (green) is the "
             "drift; re-logged with the corrected poses after every keyframe and loop.\n"
             "- `world/final/estimate_se3`: the final trajectory aligned as the evaluation aligned it (metrics.json).\n"
-            "- `frame/*`: detector score and threshold (the detector's units), class (0 sharp, 1 deblurred, "
-            "2 failed).\n- `world/map`: Gaussian centres (a subsample), every few keyframes.\n"
+            "- `frame/*`: detector score and threshold (the detector's units), class (0 sharp, 1 blurry: not "
+            "deblurred, 2 deblurred, 3 failed).\n- `world/map`: Gaussian centres (a subsample), every few keyframes.\n"
             "- `renders/*`: at the end, the map rendered at each keyframe beside the sharp ground truth.\n",
             media_type="text/markdown"), static=True)
         w, h = info.width, info.height
