@@ -194,17 +194,25 @@ def test_track_reference_skips_a_blurry_keyframe(tmp_path, monkeypatch, referenc
     assert sysm._tracking_keyframe(sysm.last_frame, far)[0].kf_id == 2
 
 
+def _bound_run(tmp_path, monkeypatch, blurry_bound: float, keyframe_max_gap: int):
+    """4 demo frames, the third routed blurry (deblurred if made a keyframe), the sharp frames' photometric bound so
+    small that every sharp-to-sharp alignment fails, the blurry frames' one ``blurry_bound``: ``(system, seq)``."""
+    seq = open_sequence("demo:160x120", num_frames=4)
+    cfg = _cfg(final_iterations=0, keyframe_max_gap=keyframe_max_gap, heldout_every=0, failed_pose="tracked",
+               deblur_iterations=3,
+               **{"tracking.max_scale_photometric": 1e-9, "tracking.max_scale_photometric_blurry": blurry_bound})
+    sysm = SlamSystem(seq, cfg, tmp_path / "o", progress=False)
+    _route_blurry(sysm, monkeypatch, 2, "deblurred")
+    sysm.run()
+    return sysm, seq
+
+
 @pytest.mark.parametrize("blurry_bound", [1.0, 1e-9])
 def test_blurry_frames_have_their_own_photometric_bound(tmp_path, monkeypatch, blurry_bound):
     """A frame routed blurry, and the frame tracked against it as a keyframe, are judged with
     tracking.max_scale_photometric_blurry; sharp frames against sharp keyframes with max_scale_photometric (here
     so small that every such alignment fails). Equal bounds (the strict ablation) fail the blurry ones too."""
-    seq = open_sequence("demo:160x120", num_frames=4)
-    cfg = _cfg(final_iterations=0, keyframe_max_gap=2, heldout_every=0, failed_pose="tracked", deblur_iterations=3,
-               **{"tracking.max_scale_photometric": 1e-9, "tracking.max_scale_photometric_blurry": blurry_bound})
-    sysm = SlamSystem(seq, cfg, tmp_path / "o", progress=False)
-    _route_blurry(sysm, monkeypatch, 2, "deblurred")  # the third frame (a keyframe: max gap 2)
-    sysm.run()
+    sysm, seq = _bound_run(tmp_path, monkeypatch, blurry_bound, keyframe_max_gap=2)  # the third frame a keyframe
     recs = sysm.records
     assert [r.frame_class for r in recs] == ["sharp", "sharp", "deblurred", "sharp"]
     assert [r.keyframe for r in recs] == [True, False, True, False]
@@ -221,14 +229,9 @@ def test_a_blurry_previous_frame_loosens_the_frame_to_frame_bound(tmp_path, monk
     """The frame-to-frame alignment of a sharp frame to a previous frame routed blurry (not a keyframe) is judged
     with the blurry bound, its alignment to the sharp keyframe with the sharp one (here failing every time): the
     frame is tracked through the frame-to-frame stage exactly when the blurry bound passes."""
-    seq = open_sequence("demo:160x120", num_frames=4)
-    cfg = _cfg(final_iterations=0, keyframe_max_gap=10, heldout_every=0, failed_pose="tracked", deblur_iterations=3,
-               **{"tracking.max_scale_photometric": 1e-9, "tracking.max_scale_photometric_blurry": blurry_bound})
-    sysm = SlamSystem(seq, cfg, tmp_path / "o", progress=False)
-    _route_blurry(sysm, monkeypatch, 2, "deblurred")  # the third frame, not a keyframe (so not deblurred)
-    sysm.run()
+    sysm, _ = _bound_run(tmp_path, monkeypatch, blurry_bound, keyframe_max_gap=10)  # no keyframe after the first
     recs = sysm.records
-    assert [r.frame_class for r in recs] == ["sharp", "sharp", "blurry", "sharp"]
+    assert [r.frame_class for r in recs] == ["sharp", "sharp", "blurry", "sharp"]  # no keyframe: not deblurred
     assert [r.keyframe for r in recs] == [True, False, False, False]
     loose = blurry_bound == 1.0
     assert [r.track_ok for r in recs[1:]] == [False, loose, loose]
