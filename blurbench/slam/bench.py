@@ -136,7 +136,7 @@ to photometric tracking (exact or good depth hides it)."""
 KITCHEN_ROWS = (
     _ours("default", "blurbench slam, default configuration"),
     _ours("off", "--blur-handling off: every frame sharp", blur_handling="off"),
-    _ours("all", "--blur-handling all: every frame deblurred and mapped as blurry", blur_handling="all"),
+    _ours("all", "--blur-handling all: every frame routed blurry, keyframes mapped as blurry", blur_handling="all"),
     _ours("fixed threshold", "the detector's calibrated threshold instead of the relative one", threshold="fixed"),
     _ours("sharp input", "control: the same frames unblurred (same noise)", input="sharp"),
     _ours("rgb-weighted", "photometric-dominant tracking (depth weight 0.05)", **RGB_WEIGHTED),
@@ -182,7 +182,7 @@ KITCHEN_FAST_ROWS = (
     _ours("learned deblurrer", "the learned deblurrer instead of RL-TV", **LEARNED),
     _ours("learned tracked on deblurred", "the learned deblurrer, deblurred frames tracked on its output",
           track_on="deblurred", **LEARNED),
-    _ours("all", "--blur-handling all: every frame deblurred and mapped as blurry", blur_handling="all"),
+    _ours("all", "--blur-handling all: every frame routed blurry, keyframes mapped as blurry", blur_handling="all"),
     _ours("rgb-weighted", "photometric-dominant tracking (depth weight 0.05)", **RGB_WEIGHTED),
     _ours("rgb-weighted off", "photometric-dominant tracking, --blur-handling off", blur_handling="off",
           **RGB_WEIGHTED),
