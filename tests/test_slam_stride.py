@@ -20,7 +20,8 @@ from blurbench.synth.pipeline import blur_path_lengths
 # every frame after the first goes through the deblurring path (and so gets exposure poses: restore_frames=all, not
 # only keyframes); nothing slow on top
 FAST = {"width": 160, "height": 120, "threads": 2, "final_iterations": 0, "mapping.iterations": 2,
-        "blur_handling": "all", "restore_frames": "all", "deblurrer": "none", "blur_aware_tracking": False, "loop_closure": False,
+        "blur_handling": "all", "restore_frames": "all",
+        "deblurrer": "none", "blur_aware_tracking": False, "loop_closure": False,
         "write_renders": False, "heldout_every": 0, "exposure_fraction": 1.0}
 
 

@@ -269,7 +269,8 @@ def test_restore_frames_keyframes_deblurs_only_what_is_used(tmp_path, monkeypatc
     assert restored_all == [2, 3] and restored_kf == [3]
     assert recs_kf[2].laplacian_ratio is None and recs_kf[3].laplacian_ratio == recs_all[3].laplacian_ratio
     np.testing.assert_array_equal(T_kf, T_all)
-    _, _, restored_pred = _restored_run(tmp_path, monkeypatch, "pred", restore_frames="keyframes", failed_pose="predicted")
+    _, _, restored_pred = _restored_run(tmp_path, monkeypatch, "pred", restore_frames="keyframes",
+                                        failed_pose="predicted")
     assert restored_pred == [2, 3]
     with pytest.raises(ConfigError, match="restore_frames"):
         _cfg(restore_frames="some")

@@ -7,8 +7,8 @@ direction) and filterable by data kind with buttons; then one view per run with 
 - the trajectory from above against the ground truth, aligned as its ``metrics.json`` says it was evaluated
   (:func:`blurbench.evaluation.trajectory_metrics.evaluate_trajectory` with the recorded alignment, association
   tolerance, offset and alignment poses), each pose coloured by its position error;
-- the detector score of every frame over time, coloured by the frame's class (sharp / blurry / deblurred / failed), with the
-  threshold (``frames.csv`` of ``blurbench slam``);
+- the detector score of every frame over time, coloured by the frame's class (sharp / blurry / deblurred / failed),
+  with the threshold (``frames.csv`` of ``blurbench slam``);
 - the position error of every frame over time, coloured by class;
 - a strip of renders beside their ground truth (held-out views first, else keyframe renders, else the images an
   ``eval --renders`` scored), a few, downscaled, as JPEG.

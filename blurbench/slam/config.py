@@ -483,10 +483,11 @@ class FrontendConfig:
     deblurring and its success test. One section (``frontend``) of :class:`SlamConfig`; each deblurrer's own
     options are a sub-section named after it (``frontend.richardson_lucy.iterations``)."""
 
-    blur_handling: str = _f("detector", "detector: route frames by the blur detector (sharp / deblurred / failed); "
-                                        "off: every frame is sharp (ablation); all: every frame is treated as "
-                                        "blurry (deblurred as restore_frames says) and mapped with its blur model "
-                                        "(ablation, like peers that assume all frames are blurry)", choices=BLUR_HANDLING)
+    blur_handling: str = _f("detector", "detector: route frames by the blur detector (sharp / blurry, a blurry one "
+                                        "deblurred or failed); off: every frame is sharp (ablation); all: every "
+                                        "frame is treated as blurry (deblurred as restore_frames says) and mapped "
+                                        "with its blur model (ablation, like peers that assume all frames are "
+                                        "blurry)", choices=BLUR_HANDLING)
     detector: str | None = _f(None, "detector.json from `blurbench rank-metrics` (unset: the committed "
                                     "reports/study/detector.json)")
     threshold_policy: str | None = _f(None, "blur threshold policy (unset: the detector file's threshold_policy, "
