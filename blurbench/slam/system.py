@@ -296,9 +296,7 @@ class SlamSystem:
         # 2'. route (the deblurring half, with the exposure of the tracked pose), 3'. track the deblurred image;
         # restore_frames=keyframes: only where the pose depends on it, else once the frame is made a keyframe
         if dec.frame_class == PENDING and self._restore_before_keyframe_policy():
-            ts = time.perf_counter()
-            dec = self.router.restore(fr.rgb, dec, None, fr.depth_m, K=self.K, exposure=ex)
-            stage["route"] += time.perf_counter() - ts
+            dec = self._restore(fr, dec, ex, stage)
             if dec.frame_class == "failed" and self.cfg.failed_pose == "predicted":  # the paper's Algorithm 1
                 T_wc, res, tracked, track_ok = T_pred, None, False, False
             elif dec.frame_class == "deblurred" and self.cfg.track_on == "deblurred" and dec.deblurred is not None:
@@ -307,16 +305,13 @@ class SlamSystem:
                                                                 two_stage=False)
                 stage["track"] += time.perf_counter() - ts
         self.sw.add("track", stage["track"])
-        self.sw.add("route", stage["route"])
         # 4. keyframe policy, 5. map back end
         last_kf, _ = self._last_keyframe()
         T_kf_cur = invert_T(last_kf.T_wc) @ T_wc
         is_kf = self.policy.decide(fr, k, T_kf_cur, dec.frame_class, last_kf.frame_index)
         if is_kf and dec.frame_class == PENDING:  # a blurry keyframe is restored for the map
-            ts = time.perf_counter()
-            dec = self.router.restore(fr.rgb, dec, None, fr.depth_m, K=self.K, exposure=ex)
-            stage["route"] += time.perf_counter() - ts
-            self.sw.add("route", time.perf_counter() - ts)
+            dec = self._restore(fr, dec, ex, stage)
+        self.sw.add("route", stage["route"])
         ts = time.perf_counter()
         if is_kf:
             inp = keyframe_input(dec, invert_T(ex.T_c_start_c_mid), invert_T(ex.T_c_end_c_mid))
@@ -335,6 +330,14 @@ class SlamSystem:
             tracked=tracked, track_ok=track_ok, track_residual=None if res is None else photometric_rms(res),
             inlier_ratio=None if res is None else float(res.inlier_ratio), keyframe=is_kf, ref_kf=ref,
             T_kf_frame=T_rel, time_s=total, stage_s=stage, exposure_fraction=fraction)
+
+    def _restore(self, fr, dec, ex, stage: dict[str, float]):
+        """:meth:`Router.restore <blurbench.slam.frontend.Router.restore>` of the pending decision ``dec`` with the
+        exposure poses ``ex``; its time is added to ``stage["route"]``."""
+        ts = time.perf_counter()
+        dec = self.router.restore(fr.rgb, dec, None, fr.depth_m, K=self.K, exposure=ex)
+        stage["route"] += time.perf_counter() - ts
+        return dec
 
     def _restore_before_keyframe_policy(self) -> bool:
         """A blurry frame is deblurred before the keyframe policy (so every blurry frame is): ``restore_frames=all``,
