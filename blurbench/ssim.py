@@ -1,8 +1,9 @@
 """Structural similarity (Wang et al. 2004), scikit-image's definition, in torch: the evaluation metric
 (:func:`ssim`, :func:`ssim_map`) and the differentiable mean the mapping losses use (:func:`ssim_torch`).
 
-A floor module (ARCHITECTURE.md, Layers): it imports nothing of blurbench, so the rasteriser's benchmark and the
-SLAM mapping loss use it without importing the evaluation harness; :mod:`blurbench.evaluation.images` re-exports it.
+A floor module (ARCHITECTURE.md, Layers): it imports only the floor's :mod:`blurbench.native` (the SSIM kernel of
+:func:`ssim_torch`), so the rasteriser's benchmark and the SLAM mapping loss use it without importing the evaluation
+harness; :mod:`blurbench.evaluation.images` re-exports it.
 
 Images are float ``[H, W, C]`` (or ``[H, W]``) with values in [0, 1] (sRGB-encoded codes / 255 for the evaluation
 metric), numpy or torch; :func:`ssim_torch` takes ``[H, W, C]`` tensors on any device and float dtype.
@@ -114,28 +115,39 @@ def _ssim_chw(x: torch.Tensor, y: torch.Tensor, data_range: float) -> torch.Tens
     return ((2 * ux * uy + c1) * (2 * vxy + c2)) / ((ux * ux + uy * uy + c1) * (vx + vy + c2))
 
 
-def ssim_torch(pred: torch.Tensor, gt: torch.Tensor, data_range: float = 1.0) -> torch.Tensor:
+def ssim_torch(pred: torch.Tensor, gt: torch.Tensor, data_range: float = 1.0, implementation: str = "auto"
+               ) -> torch.Tensor:
     """Differentiable mean SSIM of ``[H, W, C]`` tensors (same definition as :func:`ssim`, border included in the
     mean — the usual choice for a training loss); any device and float dtype. Returns a 0-d tensor.
 
+    implementation: ``auto`` — the native kernel (:class:`_NativeSSIM`) for CPU float32/64 tensors whose target
+    needs no gradient, when it can be had, else the banded form below; ``torch`` — the banded form always.
+
     Fast form for mapping losses: the separable Gaussian filter with its symmetric-reflection border is one
-    banded ``[H, H]`` and one ``[W, W]`` matrix (:func:`_blur_matrix`), so the five local moments are two
-    batched matrix products (and so is their backward), far quicker on CPU than 1-channel convolutions and
-    their backward. It is the same linear map as :func:`_gaussian_blur` (only the summation order differs).
+    banded ``[H, H]`` and one ``[W, W]`` matrix (:func:`_blur_matrix`), applied block by block to the rows of the
+    band only (:class:`_BandedBlur`), so the five local moments and their backward are a few small matrix
+    products — far quicker on CPU than 1-channel convolutions and their backward, and ~6× fewer operations than
+    the dense matrices. It is the same linear map as :func:`_gaussian_blur` (only the summation order differs;
+    the test compares the two and their gradients).
     """
     x = pred.permute(2, 0, 1)  # [C, H, W]
     y = gt.to(pred.dtype).permute(2, 0, 1)
     c, h, w = x.shape
-    if h + w > _SSIM_MATRIX_MAX:  # the dense band matrices cost O(H W (H + W)): large images use the convolutions
-        return _ssim_chw(x.unsqueeze(1), y.unsqueeze(1), data_range).mean()
-    Bh = _blur_matrix(h, x.dtype, x.device)
-    Bw = _blur_matrix(w, x.dtype, x.device)
+    if implementation not in ("auto", "torch"):
+        raise ValueError(f"ssim_torch: implementation must be 'auto' or 'torch', not {implementation!r}")
+    if (implementation == "auto" and not y.requires_grad and x.device.type == "cpu"
+            and x.dtype in (torch.float32, torch.float64)):
+        mod = _native()
+        if mod is not None:
+            return _NativeSSIM.apply(x, y, data_range, mod)
+    bh = _band_blocks(h, x.dtype, x.device)
+    bw = _band_blocks(w, x.dtype, x.device)
     if y.requires_grad:
-        ux, uy, uxx, uyy, uxy = (Bh @ torch.cat([x, y, x * x, y * y, x * y]) @ Bw.T).split(c)
+        ux, uy, uxx, uyy, uxy = _BandedBlur.apply(torch.cat([x, y, x * x, y * y, x * y]), bh, bw).split(c)
     else:  # the target's moments need no backward: only the three images that depend on pred are in the graph
-        ux, uxx, uxy = (Bh @ torch.cat([x, x * x, x * y]) @ Bw.T).split(c)
+        ux, uxx, uxy = _BandedBlur.apply(torch.cat([x, x * x, x * y]), bh, bw).split(c)
         with torch.no_grad():
-            uy, uyy = (Bh @ torch.cat([y, y * y]) @ Bw.T).split(c)
+            uy, uyy = _BandedBlur.apply(torch.cat([y, y * y]), bh, bw).split(c)
     vx = uxx - ux * ux  # population (weighted) variances / covariance
     vy = uyy - uy * uy
     vxy = uxy - ux * uy
@@ -144,10 +156,34 @@ def ssim_torch(pred: torch.Tensor, gt: torch.Tensor, data_range: float = 1.0) ->
     return (((2 * ux * uy + c1) * (2 * vxy + c2)) / ((ux * ux + uy * uy + c1) * (vx + vy + c2))).mean()
 
 
-_SSIM_MATRIX_MAX = 2400
-"""``ssim_torch`` uses the matrix form while ``H + W`` is at most this (1280x960 and below). Measured at
-320x240 only (about 15x faster than the convolutions there, forward + backward); the bound keeps the dense
-products' O(H W (H + W)) cost away from large images, where it has not been measured."""
+def _native() -> Any | None:
+    from .native import load_ssim
+
+    return load_ssim()
+
+
+class _NativeSSIM(torch.autograd.Function):
+    """:func:`ssim_torch` by the native kernel (``blurbench/native/ssim.cpp``; CPU, float32/64, a target that
+    needs no gradient): the mean and its gradient in one pass each, ~8× quicker at 320×240 than the banded
+    matrices. Agrees with the torch forms to rounding (tests/test_slam_raster_fast.py)."""
+
+    @staticmethod
+    def forward(ctx, x, y, data_range, mod):
+        taps = _gaussian_taps(SSIM_SIGMA, SSIM_TRUNCATE, x.dtype, x.device)
+        c1 = (SSIM_K1 * data_range) ** 2
+        c2 = (SSIM_K2 * data_range) ** 2
+        mean, grad = mod.ssim_mean(x.detach(), y.detach(), taps, c1, c2, bool(ctx.needs_input_grad[0]))
+        ctx.grad = grad
+        return mean
+
+    @staticmethod
+    def backward(ctx, g):
+        return g * ctx.grad, None, None, None
+
+
+_SSIM_BLOCK = 24
+"""Output rows (columns) per block of the banded filter. Measured at 320x240 (float32, 2 cores; ``ssim_torch``
+forward + backward): 43 ms at 24 against 46 at 40, 48 at 60 and 77 ms for the dense matrices."""
 
 
 @functools.lru_cache(maxsize=32)
@@ -163,6 +199,45 @@ def _blur_matrix(n: int, dtype: torch.dtype, device: torch.device) -> torch.Tens
     B = torch.zeros(n, n, dtype=torch.float64).index_put_((rows.reshape(-1), cols.reshape(-1)),
                                                           taps.repeat(n), accumulate=True)
     return B.to(dtype=dtype, device=device)
+
+
+@functools.lru_cache(maxsize=32)
+def _band_blocks(n: int, dtype: torch.dtype, device: torch.device) -> tuple[tuple[int, int, int, int, torch.Tensor,
+                                                                                  torch.Tensor], ...]:
+    """:func:`_blur_matrix` of length ``n`` cut into blocks of ``_SSIM_BLOCK`` rows: ``(o0, o1, i0, i1, B[o0:o1,
+    i0:i1], its transpose)`` with ``[i0, i1)`` the columns those rows touch (the block and the 5-sample band on
+    either side, clipped at the ends, where the reflection folds back inside)."""
+    B = _blur_matrix(n, torch.float64, torch.device("cpu"))
+    out = []
+    for o0 in range(0, n, _SSIM_BLOCK):
+        o1 = min(n, o0 + _SSIM_BLOCK)
+        cols = torch.nonzero(B[o0:o1].abs().sum(0))[:, 0]
+        i0, i1 = int(cols.min()), int(cols.max()) + 1
+        blk = B[o0:o1, i0:i1].to(dtype=dtype, device=device)
+        out.append((o0, o1, i0, i1, blk.contiguous(), blk.T.contiguous()))
+    return tuple(out)
+
+
+class _BandedBlur(torch.autograd.Function):
+    """``B_h z B_wᵀ`` of ``z [..., H, W]`` from the blocks of :func:`_band_blocks` (rows, then columns); the
+    backward is the transposed map ``B_hᵀ g B_w``, block by block too."""
+
+    @staticmethod
+    def forward(ctx, z, bh, bw):
+        ctx.bh, ctx.bw = bh, bw
+        z = torch.cat([b @ z[..., i0:i1, :] for _, _, i0, i1, b, _ in bh], -2)
+        return torch.cat([z[..., i0:i1] @ bt for _, _, i0, i1, _, bt in bw], -1)
+
+    @staticmethod
+    def backward(ctx, g):
+        h, w = g.shape[-2:]
+        gr = g.new_zeros(*g.shape[:-1], w)
+        for o0, o1, i0, i1, b, _ in ctx.bw:
+            gr[..., i0:i1] += g[..., o0:o1] @ b
+        out = g.new_zeros(*g.shape[:-2], h, w)
+        for o0, o1, i0, i1, _, bt in ctx.bh:
+            out[..., i0:i1, :] += bt @ gr[..., o0:o1, :]
+        return out, None, None
 
 
 def ssim_map(pred: Any, gt: Any, data_range: float = 1.0, *, device: str | torch.device | None = None,

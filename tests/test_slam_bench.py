@@ -211,6 +211,16 @@ def test_a_new_default_detector_reruns_the_rows_that_use_it_and_only_those(monke
     assert all(before[k] == after[k] for k in ("off", "own", "cv"))
 
 
+def test_a_reworded_row_description_reruns_nothing(tmp_path):
+    from blurbench.slam import bench as B
+
+    a = B.Row("off", "ours", {"blur_handling": "off"}, "blurred", "one wording")
+    b = B.Row("off", "ours", {"blur_handling": "off"}, "blurred", "another wording")
+    c = B.Row("off", "ours", {"blur_handling": "all"}, "blurred", "one wording")
+    key = lambda r: B._run_key(r, tmp_path, {"width": 320}, 0)  # noqa: E731
+    assert key(a) == key(b) != key(c)
+
+
 def test_the_terminal_table_fits_long_row_names():
     res = {"default": {s: _result(0.02, 21.0) for s in range(3)},
            "rgb-weighted sharp reference": {s: _result(0.03, 20.0) for s in range(3)}}

@@ -1,5 +1,5 @@
 """The fast native rasteriser (issue 5): the C++ per-Gaussian stage and its analytic backward, the span-limited
-SIMD compositing, the source-digest rebuild rule, and the matrix form of the differentiable SSIM.
+SIMD compositing, the source-digest rebuild rule, and the banded-matrix form of the differentiable SSIM.
 
 Ground truths: the PyTorch reference (its float32 autograd for tight comparisons, float64 for the model), the
 reference's plain all-pairs compositing (no tiles, no spans) and the convolution form of the SSIM.
@@ -269,15 +269,23 @@ def test_extension_name_carries_the_source_digest():
     assert d in str(native.load_raster().__file__)
 
 
-@pytest.mark.parametrize("shape", [(37, 52, 3), (64, 48, 1), (11, 11, 3)])
-def test_ssim_torch_matrix_form_equals_the_convolution_form_and_its_gradient(shape):
+@pytest.mark.parametrize("path", ["native", "banded"])
+@pytest.mark.parametrize("shape", [(37, 52, 3), (64, 48, 1), (11, 11, 3), (97, 130, 3), (240, 320, 1)])
+def test_ssim_torch_fast_forms_equal_the_convolution_form_and_its_gradient(shape, path):
+    """Both fast forms of ``ssim_torch`` — the native kernel (CPU, a target without gradient) and the banded
+    matrices (every other case) — against the separable convolutions: several blocks of the band (and a last,
+    shorter one) on either axis in the larger shapes."""
     from blurbench.evaluation.images import _ssim_chw, ssim_map, ssim_torch
+
+    if path == "native" and native.load_ssim() is None:
+        pytest.skip(f"native SSIM kernel unavailable: {native.kernel_status().get('ssim')}")
+    impl = "auto" if path == "native" else "torch"
 
     g = torch.Generator().manual_seed(sum(shape))
     a = torch.rand(*shape, generator=g, dtype=torch.float64)
     b = (a + 0.1 * torch.randn(*shape, generator=g, dtype=torch.float64)).clamp(0, 1)
     x1 = a.clone().requires_grad_()
-    v1 = ssim_torch(x1, b)
+    v1 = ssim_torch(x1, b, implementation=impl)
     v1.backward()
     x2 = a.clone().requires_grad_()
     v2 = _ssim_chw(x2.permute(2, 0, 1).unsqueeze(1), b.permute(2, 0, 1).unsqueeze(1), 1.0).mean()
@@ -285,9 +293,33 @@ def test_ssim_torch_matrix_form_equals_the_convolution_form_and_its_gradient(sha
     assert abs(v1.item() - v2.item()) < 1e-13
     assert abs(v1.item() - ssim_map(a.numpy(), b.numpy()).mean()) < 1e-12
     assert (x1.grad - x2.grad).abs().max().item() < 1e-12
-    # a target that requires grad too gets its gradient
+    # a target that requires grad too gets its gradient (the banded form: the kernel differentiates pred only)
     y = b.clone().requires_grad_()
-    ssim_torch(a, y).backward()
+    ssim_torch(a, y, implementation=impl).backward()
     y2 = b.clone().requires_grad_()
     _ssim_chw(a.permute(2, 0, 1).unsqueeze(1), y2.permute(2, 0, 1).unsqueeze(1), 1.0).mean().backward()
     assert (y.grad - y2.grad).abs().max().item() < 1e-12
+    with pytest.raises(ValueError, match="implementation"):
+        ssim_torch(a, b, implementation="cuda")
+
+
+def test_native_ssim_does_not_depend_on_the_thread_count():
+    from blurbench.ssim import ssim_torch
+
+    if native.load_ssim() is None:
+        pytest.skip(f"native SSIM kernel unavailable: {native.kernel_status().get('ssim')}")
+    g = torch.Generator().manual_seed(3)
+    a = torch.rand(240, 320, 3, generator=g)
+    b = (a + 0.1 * torch.randn(240, 320, 3, generator=g)).clamp(0, 1)
+    threads = torch.get_num_threads()
+    out = []
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            x = a.clone().requires_grad_()
+            v = ssim_torch(x, b)
+            v.backward()
+            out.append((v.item(), x.grad.clone()))
+    finally:
+        torch.set_num_threads(threads)
+    assert out[0][0] == out[1][0] and torch.equal(out[0][1], out[1][1])

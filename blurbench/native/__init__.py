@@ -44,7 +44,7 @@ HERE = Path(__file__).parent
 class Kernel:
     """One native extension: what it is called, what it is built from, and how."""
 
-    key: str  # "splat" | "raster"
+    key: str  # "splat" | "raster" | "track" | "ssim"
     what: str  # for messages
     version: int  # bump when a kernel's signature changes
     sources: tuple[str, ...]  # compiled translation units, relative to this folder
@@ -58,6 +58,12 @@ KERNELS: dict[str, Kernel] = {
     # no FMA contraction: the same rounding as torch (only the tile loops fuse, explicitly: raster_tiles.inc)
     "raster": Kernel("raster", "native raster kernel", 2, ("raster.cpp",), ("raster.cpp", "raster_tiles.inc"),
                      ("-O3", "-fopenmp", "-ffp-contract=off")),
+    # dense RGB-D tracking's per-iteration work (blurbench.slam.tracking); no FMA contraction, as raster
+    "track": Kernel("track", "native tracking kernel", 1, ("track.cpp",), ("track.cpp",),
+                    ("-O3", "-ffp-contract=off")),
+    # the mapping loss's mean SSIM and its gradient (blurbench.ssim)
+    "ssim": Kernel("ssim", "native SSIM kernel", 1, ("ssim.cpp",), ("ssim.cpp",),
+                   ("-O3", "-fopenmp", "-ffp-contract=off")),
 }
 LDFLAGS = ("-fopenmp",)
 
@@ -184,11 +190,28 @@ def load_raster() -> Any | None:
     return mod
 
 
+@functools.cache
+def load_track() -> Any | None:
+    """The compiled tracking kernel (``track.cpp``: warp and residuals, medians, robust cost, normal equations of
+    one pyramid level), or None when it cannot be had (a warning says why, once; ``BLURBENCH_NATIVE=0``
+    disables it too)."""
+    return _load(KERNELS["track"])
+
+
+@functools.cache
+def load_ssim() -> Any | None:
+    """The compiled SSIM kernel (``ssim.cpp``: the mean SSIM of :func:`blurbench.ssim.ssim_torch` and its
+    gradient), or None when it cannot be had (a warning says why, once; ``BLURBENCH_NATIVE=0`` disables it too)."""
+    return _load(KERNELS["ssim"])
+
+
 def kernel_status() -> dict[str, str]:
     """How each native kernel is served here: ``prebuilt at install (...)``, ``compiled at first use (...)``,
     ``disabled ...`` or ``unavailable: ... (torch path)``. Loads the kernels if they are not loaded yet."""
     load()
     raster = load_raster()
+    load_track()
+    load_ssim()
     status = {k: _STATUS[k] for k in KERNELS if k in _STATUS}  # in KERNELS' order, whichever loaded first
     if raster is not None:
         status["raster"] += f", tile loops {raster.tile_isa()}"

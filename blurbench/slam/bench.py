@@ -129,6 +129,7 @@ def _ours(name: str, description: str, input: str = "blurred", **options) -> Row
     return Row(name, "ours", options, input, description)
 
 
+TORCH_KERNELS = {"tracking.implementation": "torch", "mapping.ssim_implementation": "torch"}
 RGB_WEIGHTED = {"tracking.depth_weight": 0.05}
 """Photometric-dominant tracking: the depth term at 1/20 of its weight, so the benchmark measures what blur does
 to photometric tracking (exact or good depth hides it)."""
@@ -161,6 +162,8 @@ KITCHEN_ROWS = (
           mode="parallel"),
     _ours("restore every blurry frame", "every blurry frame deblurred, not only keyframes (the same trajectory; "
           "the time it costs)", restore_frames="all"),
+    _ours("torch kernels", "the tracker's and the SSIM loss's torch reference instead of their native kernels (the "
+          "same run to rounding; the time the kernels save)", **TORCH_KERNELS),
     Row("opencv", "opencv", {}, "blurred", "cv2.Odometry RGB-D, chained frame to frame"),
 )
 DEMO_ROWS = (
@@ -195,6 +198,8 @@ KITCHEN_FAST_ROWS = (
           track_reference="sharp", **RGB_WEIGHTED),
     _ours("restore every blurry frame", "every blurry frame deblurred, not only keyframes (the same trajectory; "
           "the time it costs)", restore_frames="all"),
+    _ours("torch kernels", "the tracker's and the SSIM loss's torch reference instead of their native kernels (the "
+          "same run to rounding; the time the kernels save)", **TORCH_KERNELS),
     # the map's blur model (issue 15): the default is the paper's system without the BPN and without exposure
     # trajectory optimisation; these rows add them (the paper's ablation read from the other side)
     _ours("bpn", "the Blur Proposal Network for non-sharp keyframes", **{"mapping.bpn": True}),
@@ -471,6 +476,11 @@ def targets(suite: str, agg: dict[str, dict[str, Any]], results) -> dict[str, An
             "mean": f["mean"], "ok": f["mean"] >= 2.0}
         check("throughput: deblurring keyframes only vs every blurry frame, beyond the spread", "default",
               "restore every blurry frame", "fps", "higher")
+        f = fig("default", "fps_processing")
+        checks["processing throughput >= 2 frames/s (SLAM only, its scoring excluded; issue 16)"] = (
+            None if f is None else {"mean": f["mean"], "ok": f["mean"] >= 2.0})
+        check("throughput: native tracking and SSIM kernels vs their torch reference, beyond the spread",
+              "default", "torch kernels", "fps", "higher")
     if suite == "kitchen-defocus":
         check("the suite's blur limits mapping: sharp-input control's held-out PSNR above off's, beyond the spread",
               "sharp input", "off", "heldout_psnr_db", "higher")
@@ -495,10 +505,13 @@ def targets(suite: str, agg: dict[str, dict[str, Any]], results) -> dict[str, An
 
 
 def _run_key(row: Row, seq_path: Path, base: dict[str, Any], seed: int) -> str:
-    """What a finished run must match to be reused: the row, input, options, seed and, for a row that routes by
-    the committed detector (our system, blur_handling detector, no detector file of its own), that file's SHA-256
-    (:func:`_default_detector_sha256`) — so a new default detector reruns those rows and only those."""
-    d: dict[str, Any] = {"row": asdict(row), "input": str(seq_path), "base": base, "seed": seed}
+    """What a finished run must match to be reused: the row (its description aside), input, options, seed and, for
+    a row that routes by the committed detector (our system, blur_handling detector, no detector file of its own),
+    that file's SHA-256 (:func:`_default_detector_sha256`) — so a new default detector reruns those rows and only
+    those."""
+    # the description is prose: rewording it reruns nothing
+    d: dict[str, Any] = {"row": {k: v for k, v in asdict(row).items() if k != "description"},
+                         "input": str(seq_path), "base": base, "seed": seed}
     opts = {**base, **row.options}
     uses_default = (row.kind == "ours" and str(opts.get("frontend.blur_handling", opts.get("blur_handling", "detector")))
                     == "detector" and not (opts.get("frontend.detector") or opts.get("detector")))

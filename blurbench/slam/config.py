@@ -29,6 +29,7 @@ RESTORE_FRAMES = ("keyframes", "all")
 SLAM_MODES = ("sequential", "parallel")
 """How the front end and the map back end share the run (:mod:`blurbench.slam.backend`)."""
 KERNELS = ("huber", "student_t")
+IMPLEMENTATIONS = ("auto", "torch")  # of a computation with a native kernel: that kernel where it can run, or torch
 """Robust kernels of the tracker (:func:`blurbench.slam.tracking.robust_weights`)."""
 LOOP_BACKENDS = ("auto", "pycolmap", "opencv")
 """Absolute-pose back-ends of loop verification (re-exported as ``blurbench.slam.loop.BACKENDS``)."""
@@ -102,6 +103,11 @@ class TrackingConfig:
                                         "(metres)")
     max_translation_m: float = _f(1.0, "largest plausible translation between the two frames for ok (metres)")
     max_rotation_deg: float = _f(45.0, "largest plausible rotation between the two frames for ok (degrees)")
+    implementation: str = _f("auto", "auto: each iteration's warp, residuals, robust scales, cost and normal "
+                                     "equations by the native kernel (blurbench/native/track.cpp) for CPU float32 "
+                                     "frames when it can be had, else by torch; torch: the torch reference always "
+                                     "(the same alignment to rounding, ~4x slower per alignment on CPU)",
+                             choices=IMPLEMENTATIONS)
 
     def __post_init__(self) -> None:
         if isinstance(self.iterations, int):
@@ -117,6 +123,9 @@ class TrackingConfig:
             raise ConfigError(f"TrackingConfig.iterations must be non-negative counts, got {self.iterations}")
         if self.kernel not in KERNELS:
             raise ConfigError(f"TrackingConfig.kernel must be one of {', '.join(KERNELS)}, not {self.kernel!r}")
+        if self.implementation not in IMPLEMENTATIONS:
+            raise ConfigError(f"TrackingConfig.implementation (tracking.implementation) must be one of "
+                              f"{', '.join(IMPLEMENTATIONS)}, not {self.implementation!r}")
         if self.photometric_weight < 0 or self.depth_weight < 0 or self.photometric_weight + self.depth_weight <= 0:
             raise ConfigError("TrackingConfig.photometric_weight and depth_weight must be >= 0 and not both 0, got "
                               f"{self.photometric_weight}, {self.depth_weight}")
@@ -153,6 +162,10 @@ class MappingConfig:
     lambda_rgb: float = _f(0.8, "weight of the colour loss")
     lambda_depth: float = _f(0.2, "weight of the depth loss (L1 on pixels with valid observed depth)")
     ssim_weight: float = _f(0.2, "colour loss (1 − ssim_weight)·L1 + ssim_weight·(1 − SSIM)")
+    ssim_implementation: str = _f("auto", "the SSIM of the colour loss (blurbench.ssim.ssim_torch): auto: the "
+                                          "native kernel (blurbench/native/ssim.cpp) on CPU when it can be had, "
+                                          "else banded matrix products in torch; torch: torch always (the same "
+                                          "loss to rounding, slower)", choices=IMPLEMENTATIONS)
     lambda_scale: float = _f(10.0, "weight of the elongation regulariser")
     max_anisotropy: float = _f(10.0, "r_max: the largest axis ratio of a Gaussian that costs nothing")
     w_sharp: float = _f(2.0, "loss weight of keyframes the detector calls sharp")
@@ -272,6 +285,9 @@ class MappingConfig:
         for name in ("lr_bpn", "lr_subframe_pose"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"MappingConfig.{name} (mapping.{name}) must be > 0, got {getattr(self, name)}")
+        if self.ssim_implementation not in IMPLEMENTATIONS:
+            raise ConfigError(f"MappingConfig.ssim_implementation (mapping.ssim_implementation) must be one of "
+                              f"{', '.join(IMPLEMENTATIONS)}, not {self.ssim_implementation!r}")
         if self.exposure_model not in EXPOSURE_MODELS:
             raise ConfigError(f"MappingConfig.exposure_model (mapping.exposure_model) must be one of "
                               f"{', '.join(EXPOSURE_MODELS)}, not {self.exposure_model!r}")

@@ -91,7 +91,7 @@ def track_blur_aware(ref, ref_image: np.ndarray, ref_depth: np.ndarray, cur, K: 
     Returns ``(T_ref_cur, result, fraction)``: ``fraction`` 0 when no re-blurred reference fits better than the
     sharp one.
     """
-    from .tracking import prepare_frame, track
+    from .tracking import intensity_pyramid, track, with_intensities
 
     best_scale = plain.residual_scale.get("photometric", math.inf)
     best = (np.asarray(T_ref_cur), plain, 0.0)
@@ -99,9 +99,9 @@ def track_blur_aware(ref, ref_image: np.ndarray, ref_depth: np.ndarray, cur, K: 
     dev = device if device is not None else ref.device
     images = reblur_candidates(ref_image, ref_depth, K, twist_per_frame, tuple(candidates))
     for f, lin in zip(candidates, images):
-        blurred = prepare_frame(lin, ref_depth, K, ref.levels, dev)
         # the same reference pixels (chosen on the sharp reference's depth and gradients), blurred intensities
-        r = track(dataclasses.replace(ref, gray=blurred.gray, _selection={}), cur, T_ref_cur, fast)
+        gray = intensity_pyramid(lin, ref.levels, dev, ref.dtype, ref.encoding)
+        r = track(with_intensities(ref, gray), cur, T_ref_cur, fast)
         sc = r.residual_scale.get("photometric", math.inf)
         if r.ok and math.isfinite(sc) and sc < best_scale:
             best_scale, best = sc, (r.T_ref_cur, r, float(f))

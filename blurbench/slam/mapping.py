@@ -246,19 +246,20 @@ def image_pyramid(img: torch.Tensor, levels: int) -> list[torch.Tensor]:
 
 
 def colour_loss(renders: list[torch.Tensor], targets: list[torch.Tensor], exposures: list[torch.Tensor] | None,
-                ssim_weight: float) -> tuple[torch.Tensor, torch.Tensor]:
+                ssim_weight: float, ssim_implementation: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
     """The colour term of the mapping loss over scales: the mean over ``s`` of
     ``(1 − ssim_weight)·L1 + ssim_weight·(1 − SSIM)`` between ``exp(a_s)·R_s + b_s`` and ``T_s``.
 
     renders, targets: per scale ``[H_s, W_s, 3]`` sRGB (finest first); exposures: per scale ``[2, 3]`` ``(a_s, b_s)``
-    (per colour channel), or None for no exposure compensation. Returns ``(loss, L1 at the finest scale)``."""
+    (per colour channel), or None for no exposure compensation; ssim_implementation: that of
+    :func:`blurbench.ssim.ssim_torch`. Returns ``(loss, L1 at the finest scale)``."""
     terms, l1_0 = [], None
     for s, (r, t) in enumerate(zip(renders, targets)):
         if exposures is not None:
             a, b = exposures[s][0], exposures[s][1]
             r = torch.exp(a) * r + b
         l1 = (r - t).abs().mean()
-        terms.append((1 - ssim_weight) * l1 + ssim_weight * (1 - ssim_torch(r, t)))
+        terms.append((1 - ssim_weight) * l1 + ssim_weight * (1 - ssim_torch(r, t, implementation=ssim_implementation)))
         if s == 0:
             l1_0 = l1
     return (terms[0] if len(terms) == 1 else torch.stack(terms).mean()), l1_0
@@ -421,7 +422,8 @@ class Mapper:
         rgb, depth, _alpha = kf.model.predict(gmap, kf, K, width, height, pose_delta, c, **extra)
         S = int(c.loss_scales)
         colour, l1 = colour_loss(image_pyramid(rgb, S), image_pyramid(target, S),
-                                 self.scale_exposures(kf, level) if c.exposure else None, c.ssim_weight)
+                                 self.scale_exposures(kf, level) if c.exposure else None, c.ssim_weight,
+                                 c.ssim_implementation)
         valid = target_depth > 0
         ldepth = (depth - target_depth).abs()[valid].mean() if bool(valid.any()) else rgb.sum() * 0
         loss = self.class_weight(kf.frame_class) * (c.lambda_rgb * colour + c.lambda_depth * ldepth)

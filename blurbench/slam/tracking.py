@@ -58,6 +58,7 @@ selected). All tensors live on the frames' device (CPU or CUDA); the 8×8 solves
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -245,6 +246,30 @@ def _to_linear_luminance(image: Any, where: str) -> np.ndarray | torch.Tensor:
     return a
 
 
+def intensity_pyramid(image: Any, levels: int, device: torch.device, dtype: torch.dtype = torch.float32,
+                      encoding: str = "srgb") -> list[torch.Tensor]:
+    """The intensity levels of :func:`prepare_frame` alone (``TrackFrame.gray``: ``[H_l, W_l]``, index 0 finest;
+    see *Intensity* and *Pyramids* in the module docstring); ``image`` as there."""
+    lum = _to_linear_luminance(image, "prepare_frame")
+    lum_t = torch.as_tensor(np.ascontiguousarray(lum) if isinstance(lum, np.ndarray) else lum).to(device, dtype)
+    H, W = lum_t.shape
+    if min(H, W) >> (levels - 1) < 4:
+        raise ConfigError(f"prepare_frame: {levels} levels leave a coarsest level under 4 pixels for a {W}x{H} image")
+    lin = [lum_t]
+    for _ in range(levels - 1):
+        lin.append(downsample_intensity(lin[-1]))
+    return [(_srgb_encode(x) if encoding == "srgb" else x.clamp(0.0, 1.0)).contiguous() for x in lin]
+
+
+def with_intensities(ref: TrackFrame, gray: list[torch.Tensor]) -> TrackFrame:
+    """``ref`` with other intensity levels ``gray`` (e.g. the reference re-blurred, :mod:`blurbench.slam.exposure`)
+    but the same depth, gradients and hence the same selected pixels: the selections ``ref`` has made already are
+    kept, with their intensities read from ``gray`` (the same pixels :func:`_select_pixels` would choose again)."""
+    sel = {k: _Level(X=v.X, I=gray[k[0]].reshape(-1)[v.idx].contiguous(), idx=v.idx)
+           for k, v in ref._selection.items()}
+    return dataclasses.replace(ref, gray=gray, _selection=sel)
+
+
 def prepare_frame(image: Any, depth_m: Any, K: np.ndarray, levels: int = 3, device: str | torch.device | None = None,
                   *, encoding: str = "srgb", dtype: torch.dtype = torch.float32) -> TrackFrame:
     """Build the pyramids of one frame for :func:`track`.
@@ -269,11 +294,8 @@ def prepare_frame(image: Any, depth_m: Any, K: np.ndarray, levels: int = 3, devi
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
         raise DataFormatError(where, f"K has shape {K.shape}", expected="[3, 3] intrinsic matrix")
-    lum = _to_linear_luminance(image, where)
-    lum_t = torch.as_tensor(np.ascontiguousarray(lum) if isinstance(lum, np.ndarray) else lum).to(device, dtype)
-    H, W = lum_t.shape
-    if min(H, W) >> (levels - 1) < 4:
-        raise ConfigError(f"prepare_frame: {levels} levels leave a coarsest level under 4 pixels for a {W}x{H} image")
+    gray = intensity_pyramid(image, levels, device, dtype, encoding)
+    H, W = gray[0].shape
     depth_t = None
     if depth_m is not None:
         d = torch.as_tensor(np.ascontiguousarray(depth_m) if not isinstance(depth_m, torch.Tensor) else depth_m)
@@ -283,10 +305,6 @@ def prepare_frame(image: Any, depth_m: Any, K: np.ndarray, levels: int = 3, devi
         d = d.to(device, dtype)
         depth_t = torch.where(torch.isfinite(d) & (d > 0), d, torch.zeros_like(d))
 
-    lin = [lum_t]
-    for _ in range(levels - 1):
-        lin.append(downsample_intensity(lin[-1]))
-    gray = [(_srgb_encode(x) if encoding == "srgb" else x.clamp(0.0, 1.0)).contiguous() for x in lin]
     depths = None
     if depth_t is not None:
         depths = [depth_t]
@@ -357,6 +375,7 @@ class _Level:
 
     X: torch.Tensor
     I: torch.Tensor
+    idx: torch.Tensor  # [N] int64: the pixels' flat indices in the level
 
 
 def _select_pixels(ref: TrackFrame, level: int, cfg: TrackingConfig) -> _Level:
@@ -395,7 +414,7 @@ def _select_pixels(ref: TrackFrame, level: int, cfg: TrackingConfig) -> _Level:
     v = torch.div(idx, W, rounding_mode="floor").to(ref.dtype)
     z = d.reshape(-1)[idx]
     X = torch.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
-    out = _Level(X=X.contiguous(), I=ref.gray[level].reshape(-1)[idx].contiguous())
+    out = _Level(X=X.contiguous(), I=ref.gray[level].reshape(-1)[idx].contiguous(), idx=idx)
     ref._selection[key] = out
     return out
 
@@ -523,6 +542,95 @@ def _rms(r: torch.Tensor, m: torch.Tensor) -> float:
     return float(torch.sqrt((r[m] ** 2).mean())) if bool(m.any()) else float("nan")
 
 
+def _scale(median: float | None, floor: float) -> float:
+    """:func:`robust_scale` from the median of ``|r|`` (``None``: no residual)."""
+    return float(floor) if median is None else max(_MAD_TO_SIGMA * median, float(floor))
+
+
+class _TorchOps:
+    """One level's per-iteration work — warp and residuals, robust scales, cost, normal equations — in torch on
+    any device: the reference implementation (and the path on CUDA, in float64, or without the native kernel)."""
+
+    name = "torch"
+
+    def evaluate(self, sel: _Level, cur: TrackFrame, level: int, M: np.ndarray, ab: np.ndarray,
+                 cfg: TrackingConfig, use_depth: bool) -> _Eval:
+        return _evaluate(sel, cur, level, M, ab, cfg, use_depth)
+
+    def medians(self, e: _Eval, use_depth: bool) -> tuple[float | None, float | None]:
+        """Medians of ``|r_I|`` over ``m_I`` and of ``|r_D / dscale|`` over ``m_D`` (None where empty)."""
+        mI = float(e.r_I[e.m_I].abs().median()) if bool(e.m_I.any()) else None
+        mD = None
+        if use_depth and bool(e.m_D.any()):
+            mD = float((e.r_D / e.dscale)[e.m_D].abs().median())
+        return mI, mD
+
+    def cost(self, e: _Eval, sc: _Scales, cfg: TrackingConfig) -> float:
+        return _cost(e, sc, cfg)
+
+    def normal_equations(self, e: _Eval, sel: _Level, cur: TrackFrame, level: int, sc: _Scales,
+                         cfg: TrackingConfig) -> tuple[np.ndarray, np.ndarray]:
+        return _normal_equations(e, sel, cur, level, sc, cfg)
+
+    def fields(self, e: _Eval) -> _Eval:
+        """The evaluation as :class:`_Eval` tensors (for the per-level statistics)."""
+        return e
+
+
+class _NativeOps(_TorchOps):
+    """The same work in one pass per call of the native kernel (``blurbench/native/track.cpp``; CPU, float32):
+    the torch path costs ~60 small tensor operations per iteration, whose overhead dominates at a few thousand
+    pixels. Agrees with :class:`_TorchOps` to rounding (tests/test_track_native.py)."""
+
+    name = "native"
+
+    def __init__(self, mod: Any):
+        self.mod = mod
+
+    def evaluate(self, sel, cur, level, M, ab, cfg, use_depth):
+        K = cur.K[level]
+        return self.mod.evaluate(sel.X, sel.I, cur.stack[level], float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
+                                 float(K[1, 2]), [float(v) for v in np.asarray(M)[:3].reshape(-1)], float(ab[0]),
+                                 float(ab[1]), float(cfg.min_depth_m), float(cfg.max_depth_m), bool(use_depth),
+                                 float(cfg.depth_noise_power))
+
+    def medians(self, e, use_depth):
+        mI, mD = self.mod.medians(e, bool(use_depth))
+        return (None if mI < 0 else mI), (None if mD < 0 else mD)
+
+    def cost(self, e, sc, cfg):
+        return self.mod.cost(e, sc.sI, sc.sD, cfg.photometric_weight, cfg.depth_weight, _KERNEL_CODES[cfg.kernel],
+                             cfg.huber_k_photometric, cfg.huber_k_depth, cfg.student_t_nu)
+
+    def normal_equations(self, e, sel, cur, level, sc, cfg):
+        K = cur.K[level]
+        v = np.asarray(self.mod.normal_equations(e, sel.I, sc.sI, sc.sD, cfg.photometric_weight, cfg.depth_weight,
+                                                 _KERNEL_CODES[cfg.kernel], cfg.huber_k_photometric,
+                                                 cfg.huber_k_depth, cfg.student_t_nu, float(K[0, 0]),
+                                                 float(K[1, 1])))
+        return v[:64].reshape(8, 8), v[64:]
+
+    def fields(self, e):
+        return _Eval(r_I=e[:, 0], m_I=e[:, 1] > 0.5, r_D=e[:, 2], m_D=e[:, 3] > 0.5, P=e[:, 4:7], samples=None,
+                     Z=e[:, 6], Dc=e[:, 11], dscale=e[:, 12])
+
+
+_KERNEL_CODES = {"huber": 0, "student_t": 1}
+
+
+def tracking_ops(frame: TrackFrame, implementation: str = "auto") -> _TorchOps:
+    """The implementation :func:`track` uses for frames like ``frame`` (``TrackingConfig.implementation``):
+    ``auto`` — the native kernel for CPU float32 frames when it can be had (:func:`blurbench.native.load_track`;
+    ``BLURBENCH_NATIVE=0`` disables it), else torch; ``torch`` — the torch reference."""
+    if implementation == "auto" and frame.device.type == "cpu" and frame.dtype == torch.float32:
+        from ..native import load_track
+
+        mod = load_track()
+        if mod is not None:
+            return _NativeOps(mod)
+    return _TorchOps()
+
+
 def track(ref: TrackFrame, cur: TrackFrame, T_ref_cur_init: np.ndarray | None = None,
           cfg: TrackingConfig | None = None) -> TrackResult:
     """Align ``cur`` to ``ref`` (see the module docstring for the model, the solver and the conventions).
@@ -557,7 +665,8 @@ def track(ref: TrackFrame, cur: TrackFrame, T_ref_cur_init: np.ndarray | None = 
     iters = [0] * nlev
     converged = False
     info = np.zeros((6, 6))
-    last: _Eval | None = None
+    ops = tracking_ops(cur, cfg.implementation)
+    last: Any = None
     sel0: _Level | None = None
     with torch.no_grad():
         for level in range(nlev - 1, -1, -1):
@@ -565,18 +674,19 @@ def track(ref: TrackFrame, cur: TrackFrame, T_ref_cur_init: np.ndarray | None = 
             if sel.X.shape[0] == 0:
                 continue
             lam = cfg.lm_lambda_init
-            e = _evaluate(sel, cur, level, M, ab, cfg, use_depth)
+            e = ops.evaluate(sel, cur, level, M, ab, cfg, use_depth)
             level_conv = False
             n_it = 0
             while n_it < cfg.iterations_at(level):
                 n_it += 1
-                sc = _Scales(robust_scale(e.r_I[e.m_I], cfg.sigma_floor_photometric),
-                             robust_scale((e.r_D / e.dscale)[e.m_D], cfg.sigma_floor_depth_m) if use_depth else 1.0)
-                Hm, g = _normal_equations(e, sel, cur, level, sc, cfg)
+                mI, mD = ops.medians(e, use_depth)
+                sc = _Scales(_scale(mI, cfg.sigma_floor_photometric),
+                             _scale(mD, cfg.sigma_floor_depth_m) if use_depth else 1.0)
+                Hm, g = ops.normal_equations(e, sel, cur, level, sc, cfg)
                 Hm, g = Hm[:n_par, :n_par], g[:n_par]
                 if not np.any(Hm):
                     break
-                c0 = _cost(e, sc, cfg)
+                c0 = ops.cost(e, sc, cfg)
                 accepted = False
                 while lam <= cfg.lm_lambda_max:
                     A = Hm + lam * np.diag(np.diag(Hm)) + 1e-12 * np.eye(n_par)
@@ -587,8 +697,8 @@ def track(ref: TrackFrame, cur: TrackFrame, T_ref_cur_init: np.ndarray | None = 
                         continue
                     M_new = se3_exp(step[:6]) @ M
                     ab_new = ab + (np.concatenate([step[6:], np.zeros(2 - len(step[6:]))]))
-                    e_new = _evaluate(sel, cur, level, M_new, ab_new, cfg, use_depth)
-                    if _cost(e_new, sc, cfg) <= c0:
+                    e_new = ops.evaluate(sel, cur, level, M_new, ab_new, cfg, use_depth)
+                    if ops.cost(e_new, sc, cfg) <= c0:
                         M, ab, e = M_new, ab_new, e_new
                         lam = max(lam / 10.0, 1e-12)
                         accepted = True
@@ -602,18 +712,21 @@ def track(ref: TrackFrame, cur: TrackFrame, T_ref_cur_init: np.ndarray | None = 
                     level_conv = True
                     break
             iters[level] = n_it
-            rms_I[level] = _rms(e.r_I, e.m_I)
-            rms_D[level] = _rms(e.r_D, e.m_D) if use_depth else float("nan")
+            ef = ops.fields(e)
+            rms_I[level] = _rms(ef.r_I, ef.m_I)
+            rms_D[level] = _rms(ef.r_D, ef.m_D) if use_depth else float("nan")
             if level == 0:
                 converged = level_conv
                 last, sel0 = e, sel
         scale_I = scale_D = float("nan")
         if last is not None and sel0 is not None:
-            scale_I = robust_scale(last.r_I[last.m_I], 0.0) if bool(last.m_I.any()) else float("nan")
-            scale_D = robust_scale(last.r_D[last.m_D], 0.0) if use_depth and bool(last.m_D.any()) else float("nan")
-            sc = _Scales(robust_scale(last.r_I[last.m_I], cfg.sigma_floor_photometric),
-                         robust_scale((last.r_D / last.dscale)[last.m_D], cfg.sigma_floor_depth_m) if use_depth else 1.0)
-            Hm, _ = _normal_equations(last, sel0, cur, 0, sc, cfg)
+            lf = ops.fields(last)
+            scale_I = robust_scale(lf.r_I[lf.m_I], 0.0) if bool(lf.m_I.any()) else float("nan")
+            scale_D = robust_scale(lf.r_D[lf.m_D], 0.0) if use_depth and bool(lf.m_D.any()) else float("nan")
+            mI, mD = ops.medians(last, use_depth)
+            sc = _Scales(_scale(mI, cfg.sigma_floor_photometric),
+                         _scale(mD, cfg.sigma_floor_depth_m) if use_depth else 1.0)
+            Hm, _ = ops.normal_equations(last, sel0, cur, 0, sc, cfg)
             Hm = Hm[:n_par, :n_par]
             if n_par == 8:
                 Hpp, Hpa, Haa = Hm[:6, :6], Hm[:6, 6:], Hm[6:, 6:]
@@ -633,12 +746,13 @@ def track(ref: TrackFrame, cur: TrackFrame, T_ref_cur_init: np.ndarray | None = 
         valid_px, valid_ratio, inlier_ratio = 0, 0.0, 0.0
         reasons.append("no reference pixel with valid depth at the finest level")
     else:
-        valid_px = int(last.m_I.sum())
+        lf = ops.fields(last)
+        valid_px = int(lf.m_I.sum())
         valid_ratio = valid_px / max(n_sel, 1)
-        inl = last.m_I & (last.r_I.abs() <= cfg.inlier_photometric)
+        inl = lf.m_I & (lf.r_I.abs() <= cfg.inlier_photometric)
         if use_depth:
-            bound = cfg.inlier_depth_m + cfg.inlier_depth_rel * last.Z.abs()
-            inl = inl & (~last.m_D | (last.r_D.abs() <= bound))
+            bound = cfg.inlier_depth_m + cfg.inlier_depth_rel * lf.Z.abs()
+            inl = inl & (~lf.m_D | (lf.r_D.abs() <= bound))
         inlier_ratio = float(inl.sum()) / max(valid_px, 1)
         if valid_px < cfg.min_valid_pixels:
             reasons.append(f"{valid_px} valid pixels < min_valid_pixels={cfg.min_valid_pixels}")
