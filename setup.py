@@ -1,8 +1,8 @@
 """Builds blurbench's native C++ kernels at install time (the rest of the metadata is in ``pyproject.toml``).
 
-The kernels (``blurbench/native``: z-buffer splatting, the Gaussian rasteriser) are torch C++ extensions, so they
-are compiled against the torch of the environment blurbench is installed into. Install torch first and install
-blurbench without build isolation::
+The kernels (``blurbench/native``: z-buffer splatting, the Gaussian rasteriser, tracking, SSIM) are torch C++
+extensions, so they are compiled against the torch of the environment blurbench is installed into. Install torch
+first and install blurbench without build isolation::
 
     pip install torch==2.13.0 && pip install --no-build-isolation -e .
 

@@ -136,7 +136,7 @@ def ssim_torch(pred: torch.Tensor, gt: torch.Tensor, data_range: float = 1.0, im
     if implementation not in ("auto", "torch"):
         raise ValueError(f"ssim_torch: implementation must be 'auto' or 'torch', not {implementation!r}")
     if (implementation == "auto" and not y.requires_grad and x.device.type == "cpu"
-            and x.dtype in (torch.float32, torch.float64)):
+            and x.dtype in (torch.float32, torch.float64) and min(h, w) > int(SSIM_TRUNCATE * SSIM_SIGMA + 0.5)):
         mod = _native()
         if mod is not None:
             return _NativeSSIM.apply(x, y, data_range, mod)
@@ -164,8 +164,9 @@ def _native() -> Any | None:
 
 class _NativeSSIM(torch.autograd.Function):
     """:func:`ssim_torch` by the native kernel (``blurbench/native/ssim.cpp``; CPU, float32/64, a target that
-    needs no gradient): the mean and its gradient in one pass each, ~8× quicker at 320×240 than the banded
-    matrices. Agrees with the torch forms to rounding (tests/test_slam_raster_fast.py)."""
+    needs no gradient, images larger than the window radius): the mean and its gradient in one pass each,
+    forward + backward at 320×240 ~18 ms against the banded matrices' ~43 (float32, 2 cores). Agrees with the
+    torch forms to rounding (tests/test_slam_raster_fast.py)."""
 
     @staticmethod
     def forward(ctx, x, y, data_range, mod):

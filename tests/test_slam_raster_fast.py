@@ -323,3 +323,15 @@ def test_native_ssim_does_not_depend_on_the_thread_count():
     finally:
         torch.set_num_threads(threads)
     assert out[0][0] == out[1][0] and torch.equal(out[0][1], out[1][1])
+
+
+def test_ssim_torch_on_images_smaller_than_the_window_uses_the_banded_form():
+    """The native kernel needs images larger than the window radius (5 px): a coarse scale of a small image falls
+    back to the banded form (the same value as the convolutions)."""
+    from blurbench.evaluation.images import _ssim_chw, ssim_torch
+
+    g = torch.Generator().manual_seed(5)
+    a = torch.rand(4, 6, 3, generator=g, dtype=torch.float64)
+    b = torch.rand(4, 6, 3, generator=g, dtype=torch.float64)
+    ref = _ssim_chw(a.permute(2, 0, 1).unsqueeze(1), b.permute(2, 0, 1).unsqueeze(1), 1.0).mean()
+    assert abs(ssim_torch(a, b).item() - ref.item()) < 1e-13
