@@ -130,6 +130,7 @@ def _ours(name: str, description: str, input: str = "blurred", **options) -> Row
 
 
 TORCH_KERNELS = {"tracking.implementation": "torch", "mapping.ssim_implementation": "torch"}
+"""The torch references of the native tracking and SSIM kernels: the row that shows what the kernels save."""
 RGB_WEIGHTED = {"tracking.depth_weight": 0.05}
 """Photometric-dominant tracking: the depth term at 1/20 of its weight, so the benchmark measures what blur does
 to photometric tracking (exact or good depth hides it)."""

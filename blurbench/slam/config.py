@@ -29,8 +29,10 @@ RESTORE_FRAMES = ("keyframes", "all")
 SLAM_MODES = ("sequential", "parallel")
 """How the front end and the map back end share the run (:mod:`blurbench.slam.backend`)."""
 KERNELS = ("huber", "student_t")
-IMPLEMENTATIONS = ("auto", "torch")  # of a computation with a native kernel: that kernel where it can run, or torch
 """Robust kernels of the tracker (:func:`blurbench.slam.tracking.robust_weights`)."""
+IMPLEMENTATIONS = ("auto", "torch")
+"""Of a computation with a native kernel (``tracking.implementation``, ``mapping.ssim_implementation``): ``auto``
+the kernel where it can run, else torch; ``torch`` the torch reference always."""
 LOOP_BACKENDS = ("auto", "pycolmap", "opencv")
 """Absolute-pose back-ends of loop verification (re-exported as ``blurbench.slam.loop.BACKENDS``)."""
 EXPOSURE_MODELS = ("affine", "per_scale")
