@@ -162,6 +162,12 @@ def _native() -> Any | None:
     return load_ssim()
 
 
+@functools.lru_cache(maxsize=8)
+def _cached_taps(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """The SSIM window's 1-D taps (:func:`_gaussian_taps`), made once per dtype and device (a per-call loss)."""
+    return _gaussian_taps(SSIM_SIGMA, SSIM_TRUNCATE, dtype, device)
+
+
 class _NativeSSIM(torch.autograd.Function):
     """:func:`ssim_torch` by the native kernel (``blurbench/native/ssim.cpp``; CPU, float32/64, a target that
     needs no gradient, images larger than the window radius): the mean and its gradient in one pass each,
@@ -170,7 +176,7 @@ class _NativeSSIM(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, y, data_range, mod):
-        taps = _gaussian_taps(SSIM_SIGMA, SSIM_TRUNCATE, x.dtype, x.device)
+        taps = _cached_taps(x.dtype, x.device)
         c1 = (SSIM_K1 * data_range) ** 2
         c2 = (SSIM_K2 * data_range) ** 2
         mean, grad = mod.ssim_mean(x.detach(), y.detach(), taps, c1, c2, bool(ctx.needs_input_grad[0]))

@@ -129,8 +129,10 @@ def _ours(name: str, description: str, input: str = "blurred", **options) -> Row
     return Row(name, "ours", options, input, description)
 
 
-TORCH_KERNELS = {"tracking.implementation": "torch", "mapping.ssim_implementation": "torch"}
-"""The torch references of the native tracking and SSIM kernels: the row that shows what the kernels save."""
+TORCH_KERNELS_ROW = _ours("torch kernels", "the tracker's and the SSIM loss's torch reference instead of their "
+                          "native kernels (the same run to rounding; the time the kernels save)",
+                          **{"tracking.implementation": "torch", "mapping.ssim_implementation": "torch"})
+"""The torch references of the native tracking and SSIM kernels: what the kernels save (kitchen suites)."""
 RGB_WEIGHTED = {"tracking.depth_weight": 0.05}
 """Photometric-dominant tracking: the depth term at 1/20 of its weight, so the benchmark measures what blur does
 to photometric tracking (exact or good depth hides it)."""
@@ -163,8 +165,7 @@ KITCHEN_ROWS = (
           mode="parallel"),
     _ours("restore every blurry frame", "every blurry frame deblurred, not only keyframes (the same trajectory; "
           "the time it costs)", restore_frames="all"),
-    _ours("torch kernels", "the tracker's and the SSIM loss's torch reference instead of their native kernels (the "
-          "same run to rounding; the time the kernels save)", **TORCH_KERNELS),
+    TORCH_KERNELS_ROW,
     Row("opencv", "opencv", {}, "blurred", "cv2.Odometry RGB-D, chained frame to frame"),
 )
 DEMO_ROWS = (
@@ -199,8 +200,7 @@ KITCHEN_FAST_ROWS = (
           track_reference="sharp", **RGB_WEIGHTED),
     _ours("restore every blurry frame", "every blurry frame deblurred, not only keyframes (the same trajectory; "
           "the time it costs)", restore_frames="all"),
-    _ours("torch kernels", "the tracker's and the SSIM loss's torch reference instead of their native kernels (the "
-          "same run to rounding; the time the kernels save)", **TORCH_KERNELS),
+    TORCH_KERNELS_ROW,
     # the map's blur model (issue 15): the default is the paper's system without the BPN and without exposure
     # trajectory optimisation; these rows add them (the paper's ablation read from the other side)
     _ours("bpn", "the Blur Proposal Network for non-sharp keyframes", **{"mapping.bpn": True}),

@@ -719,11 +719,11 @@ def track(ref: TrackFrame, cur: TrackFrame, T_ref_cur_init: np.ndarray | None = 
                 converged = level_conv
                 last, sel0 = e, sel
         scale_I = scale_D = float("nan")
-        if last is not None and sel0 is not None:
-            lf = ops.fields(last)
-            scale_I = robust_scale(lf.r_I[lf.m_I], 0.0) if bool(lf.m_I.any()) else float("nan")
-            scale_D = robust_scale(lf.r_D[lf.m_D], 0.0) if use_depth and bool(lf.m_D.any()) else float("nan")
+        lf = None if last is None else ops.fields(last)  # the finest level's solution, as tensors
+        if lf is not None and sel0 is not None:
             mI, mD = ops.medians(last, use_depth)
+            scale_I = _MAD_TO_SIGMA * mI if mI is not None else float("nan")
+            scale_D = robust_scale(lf.r_D[lf.m_D], 0.0) if use_depth and bool(lf.m_D.any()) else float("nan")
             sc = _Scales(_scale(mI, cfg.sigma_floor_photometric),
                          _scale(mD, cfg.sigma_floor_depth_m) if use_depth else 1.0)
             Hm, _ = ops.normal_equations(last, sel0, cur, 0, sc, cfg)
@@ -746,7 +746,6 @@ def track(ref: TrackFrame, cur: TrackFrame, T_ref_cur_init: np.ndarray | None = 
         valid_px, valid_ratio, inlier_ratio = 0, 0.0, 0.0
         reasons.append("no reference pixel with valid depth at the finest level")
     else:
-        lf = ops.fields(last)
         valid_px = int(lf.m_I.sum())
         valid_ratio = valid_px / max(n_sel, 1)
         inl = lf.m_I & (lf.r_I.abs() <= cfg.inlier_photometric)
