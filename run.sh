@@ -3,7 +3,8 @@
 #   ./run.sh demo   blurbench slam on the embedded demo scene with blur synthesized on the fly (no download)
 #   ./run.sh test   run the test suite
 #   ./run.sh setup  only create/refresh .venv
-# Environment: VENV (default .venv), PYTHON (default python3), PYTEST_ARGS (extra pytest arguments).
+# Environment: VENV (default .venv), PYTHON (default python3), PYTEST_ARGS (extra pytest arguments),
+#   TEST_WORKERS (pytest-xdist worker processes for `test`, default 2; 1 runs the suite in this process).
 set -euo pipefail
 cd "$(dirname "$0")"
 VENV="${VENV:-.venv}"
@@ -34,8 +35,13 @@ case "${1:-}" in
   test)
     setup
     shift
+    # Two worker processes, one torch thread each: most tests are small tensors and Python, so one process keeps
+    # ~1.2 of two cores busy (measured: 824 s in one process, 532 s in two with one thread each, 570 s with two
+    # threads each). Tests that need a thread count set it themselves.
+    workers="${TEST_WORKERS:-2}"; par=()
+    if [[ "$workers" -gt 1 ]]; then par=(-n "$workers"); export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"; fi
     # shellcheck disable=SC2086
-    "$VENV/bin/python" -m pytest -q ${PYTEST_ARGS:-} "$@"
+    "$VENV/bin/python" -m pytest -q "${par[@]}" ${PYTEST_ARGS:-} "$@"
     ;;
   *) echo "usage: $0 demo|test|setup [extra arguments]" >&2; exit 2 ;;
 esac

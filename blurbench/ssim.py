@@ -98,21 +98,34 @@ def _ssim_map_t(pred: Any, gt: Any, data_range: float, device: str | torch.devic
     if h < SSIM_MIN_SIZE or w < SSIM_MIN_SIZE:
         raise ValueError(f"SSIM needs images of at least {SSIM_MIN_SIZE}x{SSIM_MIN_SIZE} pixels "
                          f"(the Gaussian window), got {w}x{h}")
-    return _ssim_chw(x, y, data_range)[:, 0].permute(1, 2, 0)  # [H, W, C]
+    # the metric needs no gradient: the banded matrix form of the window (~5x quicker than the 1-channel float64
+    # convolutions of the reference _ssim_chw at 640x480, equal to ~1e-16; tests/test_slam_raster_fast.py)
+    with torch.no_grad():
+        bh = _band_blocks(h, x.dtype, x.device)
+        bw = _band_blocks(w, x.dtype, x.device)
+        mu = _banded_blur(torch.cat([x, y, x * x, y * y, x * y])[:, 0], bh, bw).split(c)
+        return _ssim_from_moments(*mu, data_range).permute(1, 2, 0)  # [H, W, C]
 
 
-def _ssim_chw(x: torch.Tensor, y: torch.Tensor, data_range: float) -> torch.Tensor:
-    """SSIM map ``[C, 1, H, W]`` of ``[C, 1, H, W]`` tensors (differentiable; see :func:`ssim`)."""
-    c = x.shape[0]
-    taps = _gaussian_taps(SSIM_SIGMA, SSIM_TRUNCATE, x.dtype, x.device)
-    mu = _gaussian_blur(torch.cat([x, y, x * x, y * y, x * y]), taps)  # one pass over the five images
-    ux, uy, uxx, uyy, uxy = mu.split(c)
+def _ssim_from_moments(ux: torch.Tensor, uy: torch.Tensor, uxx: torch.Tensor, uyy: torch.Tensor, uxy: torch.Tensor,
+                       data_range: float) -> torch.Tensor:
+    """The SSIM map from the five windowed moments ``G∗x, G∗y, G∗x², G∗y², G∗xy`` (any equal shapes)."""
     vx = uxx - ux * ux  # population (weighted) variances / covariance
     vy = uyy - uy * uy
     vxy = uxy - ux * uy
     c1 = (SSIM_K1 * data_range) ** 2
     c2 = (SSIM_K2 * data_range) ** 2
     return ((2 * ux * uy + c1) * (2 * vxy + c2)) / ((ux * ux + uy * uy + c1) * (vx + vy + c2))
+
+
+def _ssim_chw(x: torch.Tensor, y: torch.Tensor, data_range: float) -> torch.Tensor:
+    """SSIM map ``[C, 1, H, W]`` of ``[C, 1, H, W]`` tensors by separable convolutions (differentiable; see
+    :func:`ssim`): the reference the banded forms of :func:`ssim`, :func:`ssim_map` and :func:`ssim_torch` are
+    tested against."""
+    c = x.shape[0]
+    taps = _gaussian_taps(SSIM_SIGMA, SSIM_TRUNCATE, x.dtype, x.device)
+    mu = _gaussian_blur(torch.cat([x, y, x * x, y * y, x * y]), taps)  # one pass over the five images
+    return _ssim_from_moments(*mu.split(c), data_range)
 
 
 def ssim_torch(pred: torch.Tensor, gt: torch.Tensor, data_range: float = 1.0, implementation: str = "auto"
@@ -148,12 +161,7 @@ def ssim_torch(pred: torch.Tensor, gt: torch.Tensor, data_range: float = 1.0, im
         ux, uxx, uxy = _BandedBlur.apply(torch.cat([x, x * x, x * y]), bh, bw).split(c)
         with torch.no_grad():
             uy, uyy = _BandedBlur.apply(torch.cat([y, y * y]), bh, bw).split(c)
-    vx = uxx - ux * ux  # population (weighted) variances / covariance
-    vy = uyy - uy * uy
-    vxy = uxy - ux * uy
-    c1 = (SSIM_K1 * data_range) ** 2
-    c2 = (SSIM_K2 * data_range) ** 2
-    return (((2 * ux * uy + c1) * (2 * vxy + c2)) / ((ux * ux + uy * uy + c1) * (vx + vy + c2))).mean()
+    return _ssim_from_moments(ux, uy, uxx, uyy, uxy, data_range).mean()
 
 
 def _native() -> Any | None:
@@ -225,6 +233,12 @@ def _band_blocks(n: int, dtype: torch.dtype, device: torch.device) -> tuple[tupl
     return tuple(out)
 
 
+def _banded_blur(z: torch.Tensor, bh: tuple, bw: tuple) -> torch.Tensor:
+    """``B_h z B_wᵀ`` of ``z [..., H, W]`` from the blocks of :func:`_band_blocks` (rows, then columns)."""
+    z = torch.cat([b @ z[..., i0:i1, :] for _, _, i0, i1, b, _ in bh], -2)
+    return torch.cat([z[..., i0:i1] @ bt for _, _, i0, i1, _, bt in bw], -1)
+
+
 class _BandedBlur(torch.autograd.Function):
     """``B_h z B_wᵀ`` of ``z [..., H, W]`` from the blocks of :func:`_band_blocks` (rows, then columns); the
     backward is the transposed map ``B_hᵀ g B_w``, block by block too."""
@@ -232,8 +246,7 @@ class _BandedBlur(torch.autograd.Function):
     @staticmethod
     def forward(ctx, z, bh, bw):
         ctx.bh, ctx.bw = bh, bw
-        z = torch.cat([b @ z[..., i0:i1, :] for _, _, i0, i1, b, _ in bh], -2)
-        return torch.cat([z[..., i0:i1] @ bt for _, _, i0, i1, _, bt in bw], -1)
+        return _banded_blur(z, bh, bw)
 
     @staticmethod
     def backward(ctx, g):

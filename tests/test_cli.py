@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
+from blurbench import artifacts
 from blurbench.cli import build_parser, main
 
 
@@ -242,3 +243,13 @@ def test_bench_raster_writes_its_artefact_with_the_environment(tmp_path, capsys)
     assert art["rows"] == printed["rows"] and art["name"] == "raster"
     env = art["environment"]
     assert env["threads"] >= 1 and env["machine"]["cores"] and env["versions"]["torch"] and "commit" in env
+    assert env["machine"]["matmul_gflops_1thread"] > 0
+    assert env["machine"]["simd"] is None or set(env["machine"]["simd"]) <= set(artifacts.SIMD_FLAGS)
+
+
+def test_the_machine_yardstick_is_a_product_rate_and_leaves_the_threads_alone():
+    import torch
+
+    before = torch.get_num_threads()
+    g = artifacts.matmul_gflops(n=64, repeats=2)
+    assert torch.get_num_threads() == before and 0 < g < 1e5

@@ -106,7 +106,9 @@ MALFORMED = [
 ]
 
 
-@pytest.mark.parametrize("key,value,field,phrase", MALFORMED, ids=[f"{m[0]}={m[1]!r}" for m in MALFORMED])
+# ids are the same in every process (pytest-xdist compares them): the sentinel is named, not shown by address
+@pytest.mark.parametrize("key,value,field,phrase", MALFORMED,
+                         ids=[f"{m[0]}=" + ("(missing)" if m[1] is _DELETE else repr(m[1])) for m in MALFORMED])
 def test_every_malformed_field_is_named_with_the_file(tmp_path, key, value, field, phrase):
     p = tmp_path / "mine.json"
     p.write_text(json.dumps(_set(key, value)))

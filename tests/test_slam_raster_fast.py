@@ -292,6 +292,9 @@ def test_ssim_torch_fast_forms_equal_the_convolution_form_and_its_gradient(shape
     v2.backward()
     assert abs(v1.item() - v2.item()) < 1e-13
     assert abs(v1.item() - ssim_map(a.numpy(), b.numpy()).mean()) < 1e-12
+    # the evaluation map (banded too, without autograd) pixel by pixel against the convolutions
+    ref_map = _ssim_chw(a.permute(2, 0, 1).unsqueeze(1), b.permute(2, 0, 1).unsqueeze(1), 1.0)[:, 0].permute(1, 2, 0)
+    assert np.abs(ssim_map(a.numpy(), b.numpy()) - ref_map.detach().numpy()).max() < 1e-13
     assert (x1.grad - x2.grad).abs().max().item() < 1e-12
     # a target that requires grad too gets its gradient (the banded form: the kernel differentiates pred only)
     y = b.clone().requires_grad_()
