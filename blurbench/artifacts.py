@@ -2,8 +2,9 @@
 
 Each artefact records what was measured *and where*: the machine (CPU model, cores, architecture, the vector
 instruction sets the CPU offers, and a one-thread matrix-product speed, so that frames/s of artefacts made on
-different machines can be put side by side with the machines' speeds), the threads torch used, the versions of the packages that matter, the commit of the code (and whether the tree had uncommitted
-changes), the command line, and when. :func:`write_artifact` adds that block (``"environment"``) to a benchmark's
+different machines can be put side by side with the machines' speeds), the threads torch used, the versions of
+the packages that matter, the commit of the code (and whether the tree had uncommitted changes), the command line,
+and when. :func:`write_artifact` adds that block (``"environment"``) to a benchmark's
 payload and writes it atomically.
 """
 
