@@ -44,8 +44,9 @@ The synchronisation rule (parallel mode):
   end's), the keyframe's frame (read-only once built).
 
 Errors in the worker reach the main thread: the next :meth:`BackendWorker.check` (every frame, every submit, while
-draining) raises the worker's exception. The native raster kernel is a pybind11 function that does not release the
-GIL, so while it runs the front end's Python waits (torch's own kernels release it).
+draining) raises the worker's exception. The native kernels (raster, splat, tracking, SSIM) release the GIL while
+they compute, as torch's own kernels do, so the two threads overlap wherever either is in compiled code
+(tests/test_raster_native.py checks the raster kernel).
 """
 
 from __future__ import annotations
