@@ -3,9 +3,11 @@
 - Where the back end never moves a keyframe the front end already tracks against (no loop, no pose refinement
   through the map) and the front end does not read the map (``refine_with_map`` off), the front end sees exactly
   what the sequential loop sees, so the two modes write the same trajectory, keyframes and frame records.
-- Where it does move them (pose refinement through the map, loop closure), the front end tracks against poses up
-  to a few keyframes older than the sequential loop would; non-keyframes are stored relative to their keyframe, so
-  the corrections reach them at the end either way. The trajectories then differ by what the refinement moves a
+- Where it does move them (pose refinement through the map, loop closure), the front end tracks against the back
+  end as it was ``parallel_lag`` keyframes ago (the fixed-lag view), not the newest state the sequential loop
+  sees; non-keyframes are stored relative to their keyframe, so the corrections reach them at the end either way.
+  The view depends on the keyframes made, never on timing: a parallel run whose worker is slowed down writes the
+  same outputs, and ``parallel_lag=0`` writes the sequential ones. The trajectories then differ by what the refinement moves a
   keyframe between its insertion and the next keyframes (sub-millimetre here); the ATE is held to 25 % of the
   sequential one plus 0.2 mm, and the keyframe count (the policy looks at motion relative to the last keyframe,
   which the lag barely changes) to within one in five.
@@ -84,6 +86,42 @@ def test_parallel_close_to_sequential_with_pose_refinement(seq, tmp_path):
     ate_s, ate_p = s.metrics["ate_rmse_m"], p.metrics["ate_rmse_m"]
     assert abs(ate_p - ate_s) <= 0.25 * ate_s + 2e-4, (ate_s, ate_p)
     assert torch.get_num_threads() == 2  # the main thread's count is back for what follows the run
+
+
+def _slow_worker(sysm, delays):
+    """Slow the back end's keyframe jobs down by ``delays`` seconds (cycled): another timing, the same input."""
+    real_insert = sysm.backend.insert
+    calls = []
+
+    def insert(*a, **k):
+        time.sleep(delays[len(calls) % len(delays)])
+        calls.append(1)
+        return real_insert(*a, **k)
+
+    sysm.backend.insert = insert
+    return calls
+
+
+@pytest.mark.parametrize("lag", [0, 1])
+def test_the_fixed_lag_view_makes_a_parallel_run_independent_of_timing(seq, tmp_path, lag):
+    """Pose refinement moves keyframes while the front end tracks: a run whose worker is slowed down (the front
+    end then waits for the view it needs) writes the very outputs of one that is not; lag 0 the sequential ones."""
+    over = {"mapping.optimize_poses": True, "mode": "parallel", "parallel_lag": lag}
+    _run(seq, tmp_path / "fast", **over)
+    sysm = SlamSystem(seq, build_config(SlamConfig, {**CFG, **over}), tmp_path / "slow", progress=False)
+    calls = _slow_worker(sysm, (0.3, 0.0, 0.6))
+    assert not sysm.run().interrupted and len(calls) >= 4
+    assert _outputs(tmp_path / "slow") == _outputs(tmp_path / "fast")
+    if lag == 0:
+        _run(seq, tmp_path / "seq", **{**over, "mode": "sequential"})
+        assert _outputs(tmp_path / "fast") == _outputs(tmp_path / "seq")
+    assert _no_worker_threads()
+
+
+def test_parallel_lag_is_validated():
+    with pytest.raises(ConfigError, match="parallel_lag"):
+        build_config(SlamConfig, {"parallel_lag": -1})
+    assert SlamConfig().parallel_lag == 1
 
 
 def test_backend_exception_reaches_the_main_thread(seq, tmp_path):

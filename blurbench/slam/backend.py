@@ -29,10 +29,13 @@ The synchronisation rule (parallel mode):
   (checkpoints, the final refinement, the outputs);
 - the front end reads the back end only through a :class:`MapSnapshot`: after every keyframe job (insertion, window
   mapping, loop closure, global adjustment — one job, never half of one) the worker publishes copies of every
-  keyframe pose, the map size and (``refine_with_map`` only) a clone of the map's tensors, by one reference
-  assignment under a lock; the front end takes the newest snapshot once per frame
-  (:meth:`BackendWorker.begin_frame`) and uses that one for the whole frame, so it never sees a half-updated map
-  or pose graph, nor two states within a frame;
+  keyframe pose, the map size and (``refine_with_map`` only) a clone of the map's tensors, under a lock, keyed by
+  the number of keyframes mapped; once per frame (:meth:`BackendWorker.begin_frame`) the front end takes the
+  snapshot of a **fixed lag** — the back end having mapped every keyframe made but the newest ``lag``
+  (``SlamConfig.parallel_lag``; at least the keyframes it started or last drained with), waiting for that job when
+  the worker is further behind — and uses it for the whole frame, so it never sees a half-updated map or pose
+  graph, nor two states within a frame, and what it sees is a function of the keyframes made, never of how fast
+  the worker ran: a parallel run gives the same result every time (``lag`` 0: the sequential result);
 - keyframes the front end made but the worker has not yet published keep the pose the front end made them at
   while the previous keyframe has not moved since (compared exactly); once it has, they are chained onto it with
   the relative pose the front end measured (``T_prev_kf_kf``: the keyframe tracked against the previous one). The
@@ -382,11 +385,14 @@ class KeyframeJob:
 class BackendWorker:
     """The :class:`MapBackend` in its own thread (parallel mode); see the module docstring for the rule."""
 
-    def __init__(self, backend: MapBackend, threads: int | None = None, max_queue: int = MAX_QUEUE):
+    def __init__(self, backend: MapBackend, threads: int | None = None, max_queue: int = MAX_QUEUE, lag: int = 1):
+        if lag < 0:
+            raise ValueError(f"lag must be 0 or more keyframes, got {lag}")
         self.backend = backend
         self.threads = threads
         self.max_queue = max_queue
-        self._lock = threading.Lock()
+        self.lag = lag
+        """The front end's view: the back end with every keyframe made but the newest ``lag`` mapped."""
         self._cv = threading.Condition()
         self._thread: threading.Thread | None = None
         self._queue: queue.Queue | None = None
@@ -409,7 +415,11 @@ class BackendWorker:
         self._made: list[tuple[np.ndarray, np.ndarray | None]] = [(kf.T_wc.copy(), None) for kf in b.keyframes]
         """Per keyframe: its pose as the front end made it and the front end's pose of the previous keyframe then."""
         self._version = 0
-        self._snapshot = self._make_snapshot()
+        self._base = len(b.keyframes)
+        """The fewest keyframes a view has mapped: those the back end held at the start (a resumed run) or at the
+        last :meth:`drain` (the view after a checkpoint is the drained one, as in the run resumed from it)."""
+        self._snapshots: dict[int, MapSnapshot] = {self._base: self._make_snapshot()}
+        """Published snapshots by the number of keyframes mapped (those a view may still need)."""
         self._view_key: tuple[int, int] | None = None
         self.begin_frame()
 
@@ -444,10 +454,26 @@ class BackendWorker:
         if self._thread is not None and not self._thread.is_alive() and self._done < self._submitted:
             raise RuntimeError("the map back end worker stopped with keyframes still queued")
 
+    def _view_size(self) -> int:
+        """Keyframes mapped in this frame's view (the fixed-lag rule, module docstring)."""
+        return max(self._base, len(self._issued) - self.lag)
+
     def begin_frame(self) -> None:
-        """Take the newest snapshot for this frame (poses of every keyframe made so far, the map)."""
-        with self._lock:
-            snap = self._snapshot
+        """Take this frame's snapshot: the back end having mapped every keyframe made but the newest ``lag`` (waits
+        for the worker when it is further behind); poses of every keyframe made so far, the map."""
+        need = self._view_size()
+        while True:
+            self.check()
+            with self._cv:
+                snap = self._snapshots.get(need)
+                if snap is not None:
+                    for n in [n for n in self._snapshots if n < need]:  # views only move forward
+                        del self._snapshots[n]
+                    break
+                if self._abandon.is_set() and self._done >= self._submitted:
+                    raise RuntimeError("the map back end worker was stopped before it mapped the keyframes this "
+                                       "frame's view needs")
+                self._cv.wait(timeout=0.05)
         self._snap = snap
         key = (snap.version, len(self._issued))
         if key == self._view_key:
@@ -540,6 +566,7 @@ class BackendWorker:
                     break
                 self._cv.wait(timeout=0.05)
         self.check()
+        self._base = len(self._issued)  # the drained back end is the view from here on (as in a resumed run)
         self.begin_frame()
 
     def close(self, abandon: bool = False, timeout: float | None = None) -> None:
@@ -595,5 +622,6 @@ class BackendWorker:
         finally:
             b.threshold = None
         snap = self._make_snapshot()
-        with self._lock:
-            self._snapshot = snap
+        with self._cv:
+            self._snapshots[len(b.keyframes)] = snap
+            self._cv.notify_all()

@@ -686,6 +686,10 @@ class SlamConfig:
     parallel_threads: int | None = _f(None, "mode=parallel: torch CPU threads of each side (the front end and the "
                                             "back end worker each get this many; torch's OpenMP thread count is "
                                             "per thread); unset: threads for both")
+    parallel_lag: int = _f(1, "mode=parallel: the front end sees the back end as it was once it had mapped every "
+                              "keyframe but the newest parallel_lag (waiting for it when the back end is further "
+                              "behind), so a parallel run's result depends on its input alone, never on timing; 0 "
+                              "waits for every keyframe's mapping (the sequential result, nothing overlapped)")
     seed: int = _f(0, "random seed (mapping frame sampling, densification)")
     exposure_fraction: float | None = _f(None, "exposure as a fraction of the camera's frame interval (the median "
                                                "timestamp step, whatever the stride) for blur kernels and virtual "
@@ -843,6 +847,8 @@ class SlamConfig:
             raise ConfigError(f"mode must be sequential or parallel, got {self.mode!r}")
         if self.parallel_threads is not None and self.parallel_threads < 1:
             raise ConfigError("parallel_threads must be at least 1")
+        if self.parallel_lag < 0:
+            raise ConfigError(f"parallel_lag must be 0 or more keyframes, got {self.parallel_lag}")
         if self.stride < 1:
             raise ConfigError("stride must be >= 1")
         if self.restore_frames not in RESTORE_FRAMES:

@@ -166,7 +166,7 @@ class SlamSystem:
                                   self.detector)
         self.worker: BackendWorker | None = None
         if cfg.mode == "parallel":
-            self.worker = BackendWorker(self.backend, cfg.parallel_threads or cfg.threads)
+            self.worker = BackendWorker(self.backend, cfg.parallel_threads or cfg.threads, lag=cfg.parallel_lag)
             self.tracker = Tracker(cfg, self.K, self.device, self.worker.render, self.worker.map_size)
         else:
             self.tracker = Tracker(cfg, self.K, self.device, self.backend.render, lambda: len(self.backend.gmap))
